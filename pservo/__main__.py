@@ -1,0 +1,3 @@
+from pservo.cli.main import main
+
+main()

@@ -1,0 +1,23 @@
+"""What the global options of ``pservo`` give every command."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from rich.console import Console
+
+
+@dataclass
+class AppContext:
+    device: str = "sim"  #: "sim", "model:SPEC" or "can"
+    rig: Path | None = None  #: rig description (TOML); None: the shipped default for the device
+    runs: Path = Path("runs")  #: where run files go
+    seed: int | None = None  #: random seed; None: drawn and recorded
+    verbosity: int = 0  #: -1 quiet, 0 normal, >0 verbose
+    realtime: bool = False  #: pace virtual-clock devices to the wall clock
+
+    def __post_init__(self) -> None:
+        # Progress and messages go to stderr; results (tables, json, paths) to stdout.
+        self.err = Console(stderr=True, quiet=self.verbosity < 0)
+        self.out = Console(highlight=False, soft_wrap=True)

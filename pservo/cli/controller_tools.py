@@ -1,0 +1,3 @@
+"""Commands of this group; registered by pservo.cli.main."""
+
+COMMANDS: list = []

@@ -1,0 +1,28 @@
+"""Errors that reach the user as one line and an exit status (design.md).
+
+The library raises these; only the CLI turns them into messages and exit codes.
+"""
+
+
+class PservoError(Exception):
+    """Base class: a problem to show as one line. ``exit_code`` per design.md."""
+
+    exit_code = 1
+
+
+class BadInput(PservoError, ValueError):
+    """Bad usage or bad input (a file, an expression, an option): exit 2."""
+
+    exit_code = 2
+
+
+class RunFailed(PservoError):
+    """A run or an analysis failed; the run file (if any) says why: exit 1."""
+
+    exit_code = 1
+
+
+class DeviceError(PservoError):
+    """A device could not be opened or stopped answering: exit 1."""
+
+    exit_code = 1

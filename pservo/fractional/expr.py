@@ -1,0 +1,161 @@
+"""Parser for transfer-function expressions in s (design.md), never ``eval``.
+
+Grammar (recursive descent; ``^`` binds tighter than unary minus, as in MATLAB)::
+
+    expr     := term (("+" | "-") term)*
+    term     := unary (("*" | "/") unary)*
+    unary    := ("+" | "-") unary | power
+    power    := atom ("^" exponent)?
+    exponent := ["+" | "-"] number | "(" ["+" | "-"] number ")"
+    atom     := number | "s" | "(" expr ")"
+    number   := digits ["." digits] [("e" | "E") ["+" | "-"] digits]  (or ".5")
+
+A real exponent is allowed on a single term (``s^1.717``, ``(2*s)^0.5``); any
+other sub-expression takes integer exponents only. Errors are
+:class:`~pservo.errors.BadInput` naming the position (1-based column).
+"""
+
+from __future__ import annotations
+
+import re
+
+from pservo.errors import BadInput
+from pservo.fractional.fotf import FOTF
+
+_NUMBER = re.compile(r"(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?")
+
+
+class ExpressionError(BadInput):
+    """A malformed expression; the message names the position."""
+
+
+class _Parser:
+    def __init__(self, text: str):
+        self.text = text
+        self.pos = 0
+
+    # lexing helpers -------------------------------------------------------
+    def _skip(self) -> None:
+        while self.pos < len(self.text) and self.text[self.pos].isspace():
+            self.pos += 1
+
+    def _peek(self) -> str:
+        self._skip()
+        return self.text[self.pos] if self.pos < len(self.text) else ""
+
+    def _error(self, what: str) -> ExpressionError:
+        found = self.text[self.pos] if self.pos < len(self.text) else "end of text"
+        found = found if found == "end of text" else repr(found)
+        return ExpressionError(f"bad expression {self.text!r}: {what} at column {self.pos + 1} (found {found})")
+
+    def _expect(self, char: str) -> None:
+        if self._peek() != char:
+            raise self._error(f"expected {char!r}")
+        self.pos += 1
+
+    def _number(self) -> float:
+        self._skip()
+        match = _NUMBER.match(self.text, self.pos)
+        if not match:
+            raise self._error("expected a number")
+        self.pos = match.end()
+        return float(match.group(0))
+
+    # grammar --------------------------------------------------------------
+    def parse(self) -> FOTF:
+        if not self.text.strip():
+            raise ExpressionError("empty expression")
+        result = self._expr()
+        if self._peek():
+            raise self._error("unexpected character")
+        return result
+
+    def _expr(self) -> FOTF:
+        value = self._term()
+        while self._peek() in ("+", "-"):
+            op = self.text[self.pos]
+            self.pos += 1
+            rhs = self._term()
+            value = value + rhs if op == "+" else value - rhs
+        return value
+
+    def _term(self) -> FOTF:
+        value = self._unary()
+        while self._peek() in ("*", "/"):
+            op = self.text[self.pos]
+            self.pos += 1
+            at = self.pos
+            rhs = self._unary()
+            if op == "*":
+                value = value * rhs
+            else:
+                if not rhs.num:
+                    self.pos = at
+                    raise self._error("division by zero")
+                value = value / rhs
+        return value
+
+    def _unary(self) -> FOTF:
+        char = self._peek()
+        if char in ("+", "-"):
+            self.pos += 1
+            operand = self._unary()
+            return -operand if char == "-" else operand
+        return self._power()
+
+    def _power(self) -> FOTF:
+        base = self._atom()
+        if self._peek() != "^":
+            return base
+        self.pos += 1
+        at = self.pos
+        exponent = self._exponent()
+        if not float(exponent).is_integer() and not base.is_monomial:
+            self.pos = at
+            raise self._error("a real exponent needs a single term such as s or (2*s) as its base")
+        try:
+            return base**exponent
+        except (ValueError, ZeroDivisionError) as exc:
+            self.pos = at
+            raise self._error(str(exc)) from None
+
+    def _exponent(self) -> float:
+        if self._peek() == "(":
+            self.pos += 1
+            value = self._signed_number()
+            self._expect(")")
+            return value
+        return self._signed_number()
+
+    def _signed_number(self) -> float:
+        sign = 1.0
+        while self._peek() in ("+", "-"):
+            if self.text[self.pos] == "-":
+                sign = -sign
+            self.pos += 1
+        return sign * self._number()
+
+    def _atom(self) -> FOTF:
+        char = self._peek()
+        if char == "s":
+            self.pos += 1
+            if self.pos < len(self.text) and (self.text[self.pos].isalnum() or self.text[self.pos] == "_"):
+                raise self._error("unknown name (the only variable is s)")
+            return FOTF.s_power(1.0)
+        if char == "(":
+            self.pos += 1
+            value = self._expr()
+            self._expect(")")
+            return value
+        if char and (char.isdigit() or char == "."):
+            return FOTF.constant(self._number())
+        if char.isalpha() or char == "_":
+            raise self._error("unknown name (the only variable is s)")
+        raise self._error("expected a number, s or '('")
+
+
+def parse(text: str) -> FOTF:
+    """Parse ``text`` into an :class:`FOTF`; raises :class:`ExpressionError`."""
+    if not isinstance(text, str):
+        raise ExpressionError(f"expression must be text, not {type(text).__name__}")
+    return _Parser(text).parse()
