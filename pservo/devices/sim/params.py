@@ -1,0 +1,157 @@
+"""Parameters of the simulated rig (shared/pneumatic-model.md), with units.
+
+Two shipped sets: ``laski`` (default; calibrated to the paper's identified
+models H(s) and G(s)) and ``datasheet`` (the paper's nominal 0.8 kg moving mass
+and a linear valve opening curve). A rig file's ``[sim]`` section picks a set
+with ``parameter_set`` and may override any parameter by its name below;
+unknown keys are bad input.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields, replace
+
+from pservo.errors import BadInput
+
+
+@dataclass(frozen=True)
+class SimParams:
+    """Every physical and numerical parameter of the sim device (SI units)."""
+
+    name: str = "laski"  #: parameter-set name, for the record
+    # supply and gas
+    supply_gauge_pa: float = 0.63e6  #: supply pressure above atmosphere (Pa), paper
+    p_atm_pa: float = 101.3e3  #: atmospheric (exhaust) pressure (Pa)
+    temperature_k: float = 293.0  #: chamber and supply temperature Ts (K), held constant
+    gas_constant_j_kg_k: float = 287.0  #: R of air (J/(kg K))
+    # cylinder
+    bore_m: float = 0.032  #: piston diameter (m), paper; area A = pi bore^2 / 4 = 8.04e-4 m^2
+    stroke_m: float = 0.6  #: stroke L (m), paper; end stops at 0 and L
+    dead_volume_m3: float = 30e-6  #: V0 per side, with tubing (m^3), assumed
+    mass_kg: float = 2.9  #: effective moving mass (kg), calibrated
+    load_force_n: float = 0.0  #: external load opposing +x (N)
+    # valve (Festo MPYE-5-1/8-HF-010)
+    valve_centre_v: float = 5.0  #: command of the mechanical centre Uc (V)
+    valve_span_v: float = 5.0  #: command from centre to full opening (V)
+    spool_frequency_hz: float = 100.0  #: fv, spool 2nd-order natural frequency (Hz)
+    spool_damping: float = 0.7  #: zv
+    opening_gain: float = 4.2  #: g of a(s) = tanh(g|s|)/tanh(g); 0 means linear
+    cmax_m3_s_pa: float = 2.75e-8  #: ISO 6358 sonic conductance at full opening (m^3/(s Pa))
+    critical_ratio: float = 0.3  #: ISO 6358 b (-)
+    laminar_ratio: float = 0.995  #: rl: linear tail of phi above it (-)
+    leak_m3_s_pa: float = 1.5e-10  #: Clk, leakage conductance of every edge (m^3/(s Pa))
+    rho0_kg_m3: float = 1.185  #: ISO 6358 reference density (kg/m^3)
+    t0_k: float = 293.15  #: ISO 6358 reference temperature (K)
+    # chambers (Richer and Hurmuzlu 2000)
+    alpha_in: float = 1.4  #: polytropic coefficient of charging (-)
+    alpha_out: float = 1.0  #: of discharging (-)
+    alpha_work: float = 1.2  #: of the volume-change term (-)
+    # friction (Karnopp stick-slip, Stribeck, viscous; cold state; dwell)
+    static_friction_n: float = 30.0  #: Fs (N), warm
+    coulomb_friction_n: float = 22.0  #: Fc (N), warm
+    stribeck_velocity_m_s: float = 0.01  #: vs (m/s)
+    viscous_n_s_m: float = 110.0  #: b (N s/m), calibrated
+    stick_velocity_m_s: float = 1e-4  #: |v| below it may re-stick (m/s)
+    cold_gain: float = 0.5  #: c_cold: Fs', Fc' = (1 + c_cold w) Fs, Fc (-)
+    cold_distance_m: float = 0.8  #: Dw: w decays as exp(-travel / Dw) while moving (m)
+    idle_time_constant_s: float = 1800.0  #: tau_idle: w recovers towards 1 at rest (s)
+    dwell_gain: float = 0.2  #: Fs* = Fs' (1 + dwell_gain td / (td + dwell_time_s)) (-)
+    dwell_time_s: float = 1.0  #: (s)
+    # end stops
+    restitution: float = 0.2  #: e at the stops (-)
+    stop_stick_velocity_m_s: float = 1e-3  #: below it the piston sticks at a stop (m/s)
+    # sensor
+    sensor_quantum_m: float = 10e-6  #: q, position resolution (m)
+    sensor_noise_m: float = 3e-6  #: standard deviation of the position noise (m)
+    # numerics
+    substep_s: float = 1e-4  #: longest explicit sub-step (s); 0.1 ms is the reference accuracy
+
+    @property
+    def area_m2(self) -> float:
+        return math.pi * self.bore_m**2 / 4.0
+
+    @property
+    def supply_pa(self) -> float:
+        """Absolute supply pressure (Pa)."""
+        return self.supply_gauge_pa + self.p_atm_pa
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+#: The shipped parameter sets.
+PARAMETER_SETS: dict[str, SimParams] = {
+    "laski": SimParams(),
+    "datasheet": SimParams(name="datasheet", mass_kg=0.8, opening_gain=0.0),
+}
+
+#: Keys of a rig file's [sim] section that are not parameters.
+DEVICE_KEYS = {"parameter_set", "initial_position_m", "cold_state"}
+
+_POSITIVE = {
+    "supply_gauge_pa", "p_atm_pa", "temperature_k", "gas_constant_j_kg_k", "bore_m", "stroke_m",
+    "dead_volume_m3", "mass_kg", "valve_span_v", "spool_frequency_hz", "spool_damping", "cmax_m3_s_pa",
+    "rho0_kg_m3", "t0_k", "alpha_in", "alpha_out", "alpha_work", "stribeck_velocity_m_s",
+    "stick_velocity_m_s", "cold_distance_m", "idle_time_constant_s", "dwell_time_s",
+    "stop_stick_velocity_m_s", "substep_s",
+}  # fmt: skip
+
+
+def _check(p: SimParams, where: str) -> SimParams:
+    for f in fields(p):
+        if f.name == "name":
+            continue
+        value = getattr(p, f.name)
+        if not math.isfinite(value):
+            raise BadInput(f"{where}: {f.name} must be finite, not {value!r}")
+        if f.name in _POSITIVE and value <= 0:
+            raise BadInput(f"{where}: {f.name} must be positive, not {value!r}")
+        if f.name not in _POSITIVE and f.name != "load_force_n" and value < 0:
+            raise BadInput(f"{where}: {f.name} must not be negative, not {value!r}")
+    if not 0 < p.critical_ratio < p.laminar_ratio < 1:
+        raise BadInput(f"{where}: need 0 < critical_ratio < laminar_ratio < 1")
+    if p.coulomb_friction_n > p.static_friction_n:
+        raise BadInput(f"{where}: coulomb_friction_n must not exceed static_friction_n")
+    if p.restitution >= 1:
+        raise BadInput(f"{where}: restitution must be below 1")
+    if p.substep_s > 1e-3:
+        raise BadInput(f"{where}: substep_s above 1 ms makes the explicit integration unstable")
+    return p
+
+
+def sim_params(parameter_set: str = "laski", overrides: dict | None = None, where: str = "sim") -> SimParams:
+    """A shipped parameter set with ``overrides`` (name -> number); BadInput naming
+    an unknown set, an unknown parameter or a value out of range."""
+    if parameter_set not in PARAMETER_SETS:
+        raise BadInput(f"{where}: unknown parameter_set {parameter_set!r} (valid: {', '.join(PARAMETER_SETS)})")
+    names = {f.name for f in fields(SimParams)} - {"name"}
+    overrides = dict(overrides or {})
+    unknown = set(overrides) - names
+    if unknown:
+        raise BadInput(f"{where}: unknown sim parameter(s) {', '.join(sorted(unknown))}")
+    values = {}
+    for key, value in overrides.items():
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise BadInput(f"{where}: {key} must be a number, not {value!r}")
+        values[key] = float(value)
+    return _check(replace(PARAMETER_SETS[parameter_set], **values), where)
+
+
+def params_from_section(section: dict, where: str = "[sim]") -> tuple[SimParams, dict]:
+    """Split a rig file's [sim] section into (parameters, device options).
+
+    Device options: ``initial_position_m`` (m, default 0.3) and ``cold_state``
+    (w at the start, 0..1, default 1.0: after a long idle)."""
+    section = dict(section)
+    name = section.pop("parameter_set", "laski")
+    if not isinstance(name, str):
+        raise BadInput(f"{where}: parameter_set must be a name, not {name!r}")
+    options = {}
+    for key in ("initial_position_m", "cold_state"):
+        if key in section:
+            value = section.pop(key)
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise BadInput(f"{where}: {key} must be a number, not {value!r}")
+            options[key] = float(value)
+    return sim_params(name, section, where), options
