@@ -1,0 +1,263 @@
+"""Controller parameters and controller files (TOML, design.md).
+
+A controller is a sum of terms k s^a applied to the control error:
+``pid`` (Kp + Ki/s + Kd s), ``fopid`` (Kp + Ki s^-lam + Kd s^mu, Podlubny's
+PI^lambda D^mu) or, as an extension, ``terms`` (any sum of k s^a, 0 < |a| < 2,
+as parsed from an expression such as ``"4"`` or
+``"7.609+29.365*s^-0.011+0.799*s^1.134"``).
+
+File keys: ``type``, ``kp``, ``ki``, ``kd``, ``lam``, ``mu`` (``terms = [[k, a],
+...]`` for type ``terms``), ``ts`` (s), ``u_min``, ``u_max`` (V relative to the
+valve centre, default -5..+5: the whole valve range), ``derivative_on``
+(``"error"``, the paper's and the default, or ``"measurement"``),
+``description``, and ``[implementation]``: ``method``, ``w_low``, ``w_high``
+(rad/s), ``order`` (states per fractional operator), ``derivative_filter``
+(rad/s, 0 = none), ``high_gain_cap`` (fit method) and ``memory`` (samples,
+Grunwald-Letnikov). See :mod:`pservo.controllers.realise` for the methods and
+the defaults, chosen by measurement.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+from pservo.errors import BadInput
+from pservo.fractional import FOTF
+
+DEFAULT_TS = 1e-3  #: s
+DEFAULT_U_MIN = -5.0  #: V relative to centre (valve 0 V)
+DEFAULT_U_MAX = 5.0  #: V relative to centre (valve 10 V)
+
+#: Implementation methods of fractional operators (see realise.py).
+METHODS = ("fit", "oustaloup", "refined-oustaloup", "grunwald-letnikov")
+#: Implementation method of the classic PID.
+PID_METHODS = ("tustin",)
+TYPES = ("pid", "fopid", "terms")
+
+
+@dataclass(frozen=True)
+class Implementation:
+    """How the operators are run per sample (see :mod:`pservo.controllers.realise`)."""
+
+    method: str = "fit"
+    w_low: float = 0.1  #: rad/s, bottom of the band where s^a is matched
+    w_high: float = 300.0  #: rad/s, top of that band (must be under pi/ts)
+    order: int = 8  #: states per fractional operator (fit, Oustaloup) or N-pairs
+    derivative_filter: float = 0.0  #: rad/s, first-order roll-off of derivative terms; 0 = none
+    high_gain_cap: float = 4.0  #: fit: max |H| / |(jw)^a| above the band, up to Nyquist
+    memory: int = 1000  #: Grunwald-Letnikov: samples of memory (0 = full, growing: bench only)
+
+    def check(self, ts: float, kind: str) -> None:
+        allowed = PID_METHODS if kind == "pid" else METHODS
+        if self.method not in allowed:
+            raise BadInput(
+                f"unknown implementation method {self.method!r} for a {kind} controller (known: {', '.join(allowed)})"
+            )
+        for name in ("w_low", "w_high", "derivative_filter", "high_gain_cap"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
+                raise BadInput(f"implementation {name} must be a finite number, got {value!r}")
+        if kind != "pid":
+            if not (0 < self.w_low < self.w_high):
+                raise BadInput(f"implementation band must satisfy 0 < w_low < w_high, got [{self.w_low}, {self.w_high}] rad/s")
+            if self.w_high >= math.pi / ts:
+                raise BadInput(
+                    f"implementation band top w_high = {self.w_high:g} rad/s is not under the Nyquist frequency "
+                    f"{math.pi / ts:g} rad/s for ts = {ts:g} s"
+                )
+        if self.derivative_filter < 0:
+            raise BadInput(f"derivative_filter must be >= 0 rad/s (0 = none), got {self.derivative_filter}")
+        if self.high_gain_cap < 1:
+            raise BadInput(f"high_gain_cap must be >= 1, got {self.high_gain_cap}")
+        for name, lo in (("order", 1), ("memory", 0)):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < lo or value > 100000:
+                raise BadInput(f"implementation {name} must be an integer >= {lo}, got {value!r}")
+        if self.method != "grunwald-letnikov" and self.order > 30:
+            raise BadInput(f"implementation order must be at most 30 states per operator, got {self.order}")
+
+
+#: The classic PID's implementation: trapezoidal integral, Tustin-filtered derivative.
+PID_IMPLEMENTATION = Implementation(method="tustin", derivative_filter=1000.0)
+
+
+@dataclass(frozen=True)
+class ControllerParams:
+    """Everything that defines a controller; cheap to build and to ``replace``."""
+
+    type: str = "fopid"
+    kp: float = 0.0
+    ki: float = 0.0
+    kd: float = 0.0
+    lam: float = 1.0  #: order of the integral (s^-lam), 0 < lam < 2
+    mu: float = 1.0  #: order of the derivative (s^mu), 0 < mu < 2
+    terms: tuple[tuple[float, float], ...] = ()  #: type "terms": (k, a) pairs
+    ts: float = DEFAULT_TS
+    u_min: float = DEFAULT_U_MIN
+    u_max: float = DEFAULT_U_MAX
+    derivative_on: str = "error"
+    implementation: Implementation = field(default_factory=Implementation)
+    description: str = ""
+
+    def replace(self, **changes) -> "ControllerParams":
+        return replace(self, **changes)
+
+    def power_terms(self) -> list[tuple[float, float]]:
+        """The controller as (k, a) pairs of k s^a (zero gains dropped, like powers merged)."""
+        if self.type == "terms":
+            raw = list(self.terms)
+        elif self.type == "pid":
+            raw = [(self.kp, 0.0), (self.ki, -1.0), (self.kd, 1.0)]
+        else:
+            raw = [(self.kp, 0.0), (self.ki, -self.lam), (self.kd, self.mu)]
+        merged: dict[float, float] = {}
+        for k, a in raw:
+            merged[a] = merged.get(a, 0.0) + k
+        return [(k, a) for a, k in sorted(merged.items()) if k != 0.0]
+
+    def ideal_tf(self) -> FOTF:
+        """The ideal continuous C(s) (no derivative filter, no band limits)."""
+        terms = self.power_terms()
+        return FOTF(terms if terms else [(0.0, 0.0)])
+
+    def check(self) -> None:
+        if self.type not in TYPES:
+            raise BadInput(f"unknown controller type {self.type!r} (known: pid, fopid, terms)")
+        for name in ("kp", "ki", "kd", "lam", "mu", "ts", "u_min", "u_max"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
+                raise BadInput(f"controller {name} must be a finite number, got {value!r}")
+        if self.ts <= 0:
+            raise BadInput(f"sample time ts must be positive, got {self.ts} s")
+        if self.type == "fopid":
+            for name in ("lam", "mu"):
+                value = getattr(self, name)
+                if not 0 < value < 2:
+                    raise BadInput(f"fractional order {name} = {value} is outside (0, 2)")
+        if self.type == "terms":
+            for k, a in self.terms:
+                if not (math.isfinite(k) and math.isfinite(a)):
+                    raise BadInput(f"controller term {k}*s^{a} is not finite")
+                if a != 0 and not 0 < abs(a) < 2:
+                    raise BadInput(f"controller term {k}*s^{a}: order {abs(a)} is outside (0, 2)")
+        if not self.u_min < self.u_max:
+            raise BadInput(f"output limits must satisfy u_min < u_max, got [{self.u_min}, {self.u_max}] V")
+        if self.derivative_on not in ("error", "measurement"):
+            raise BadInput(f"derivative_on must be 'error' or 'measurement', got {self.derivative_on!r}")
+        self.implementation.check(self.ts, self.type)
+
+    # files ------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        data: dict = {"type": self.type}
+        if self.description:
+            data["description"] = self.description
+        if self.type == "terms":
+            data["terms"] = [[float(k), float(a)] for k, a in self.terms]
+        else:
+            data.update(kp=float(self.kp), ki=float(self.ki), kd=float(self.kd))
+            if self.type == "fopid":
+                data.update(lam=float(self.lam), mu=float(self.mu))
+        data.update(ts=float(self.ts), u_min=float(self.u_min), u_max=float(self.u_max), derivative_on=self.derivative_on)
+        data["implementation"] = asdict(self.implementation)
+        return data
+
+    @classmethod
+    def from_dict(cls, data: dict, source: str = "controller") -> "ControllerParams":
+        """From a parsed controller file; BadInput naming the file and key on any problem."""
+        if not isinstance(data, dict):
+            raise BadInput(f"{source}: not a table of keys")
+        known = {"type", "description", "kp", "ki", "kd", "lam", "mu", "terms", "ts", "u_min", "u_max", "derivative_on", "implementation"}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise BadInput(f"{source}: unknown key(s) {', '.join(unknown)}")
+        kind = data.get("type")
+        if kind not in TYPES:
+            raise BadInput(f"{source}: 'type' must be \"pid\" or \"fopid\" (or \"terms\"), got {kind!r}")
+        impl_data = data.get("implementation", {})
+        if not isinstance(impl_data, dict):
+            raise BadInput(f"{source}: [implementation] must be a table")
+        base_impl = PID_IMPLEMENTATION if kind == "pid" else Implementation()
+        impl_known = set(asdict(base_impl))
+        bad = sorted(set(impl_data) - impl_known)
+        if bad:
+            raise BadInput(f"{source}: unknown [implementation] key(s) {', '.join(bad)}")
+        impl_values = dict(impl_data)
+        for name in ("w_low", "w_high", "derivative_filter", "high_gain_cap"):
+            if isinstance(impl_values.get(name), int) and not isinstance(impl_values.get(name), bool):
+                impl_values[name] = float(impl_values[name])
+        impl = replace(base_impl, **impl_values)
+        values = {k: data[k] for k in ("kp", "ki", "kd", "lam", "mu", "ts", "u_min", "u_max") if k in data}
+        for k, v in values.items():
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise BadInput(f"{source}: {k} must be a number, got {v!r}")
+            values[k] = float(v)
+        terms: tuple = ()
+        if kind == "terms":
+            raw = data.get("terms")
+            if not isinstance(raw, list) or not raw or not all(
+                isinstance(t, list) and len(t) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in t)
+                for t in raw
+            ):
+                raise BadInput(f"{source}: 'terms' must be a list of [k, a] number pairs")
+            terms = tuple((float(k), float(a)) for k, a in raw)
+        elif "terms" in data:
+            raise BadInput(f"{source}: 'terms' is only for type \"terms\"")
+        if kind == "pid" and ("lam" in data or "mu" in data):
+            raise BadInput(f"{source}: a pid controller has no 'lam' or 'mu' (use type = \"fopid\")")
+        params = cls(
+            type=kind,
+            terms=terms,
+            derivative_on=data.get("derivative_on", "error"),
+            implementation=impl,
+            description=str(data.get("description", "")),
+            **values,
+        )
+        try:
+            params.check()
+        except BadInput as exc:
+            raise BadInput(f"{source}: {exc}") from None
+        return params
+
+
+def params_from_terms(tf: FOTF, ts: float = DEFAULT_TS, text: str = "") -> ControllerParams:
+    """Parameters of a controller given as a sum of terms k s^a; BadInput if it is not one."""
+    if len(tf.den) != 1:
+        raise BadInput(f"controller {text or tf} is not a sum of terms k*s^a (it has a denominator)")
+    cd, ed = tf.den[0]
+    terms = tuple((cn / cd, en - ed) for cn, en in tf.num)
+    for k, a in terms:
+        if a != 0 and not 0 < abs(a) < 2:
+            raise BadInput(f"controller {text or tf}: term {k:g}*s^{a:g} has an order outside (0, 2)")
+    if not terms:
+        terms = ((0.0, 0.0),)
+    # the fopid shape (at most one integral and one derivative term) is kept as fopid
+    ints = [(k, a) for k, a in terms if a < 0]
+    ders = [(k, a) for k, a in terms if a > 0]
+    props = [k for k, a in terms if a == 0]
+    if len(ints) <= 1 and len(ders) <= 1:
+        return ControllerParams(
+            type="fopid",
+            kp=props[0] if props else 0.0,
+            ki=ints[0][0] if ints else 0.0,
+            lam=-ints[0][1] if ints else 1.0,
+            kd=ders[0][0] if ders else 0.0,
+            mu=ders[0][1] if ders else 1.0,
+            ts=ts,
+            description=text,
+        )
+    return ControllerParams(type="terms", terms=terms, ts=ts, description=text)
+
+
+def load_controller_params(path: Path) -> ControllerParams:
+    from pservo.store.modelfile import read_toml
+
+    return ControllerParams.from_dict(read_toml(Path(path), "controller"), f"controller file {path}")
+
+
+def save_controller_params(path: Path, params: ControllerParams) -> None:
+    from pservo.store.modelfile import write_toml
+
+    params.check()
+    write_toml(Path(path), params.to_dict())

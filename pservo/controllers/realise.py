@@ -1,0 +1,259 @@
+"""Per-sample realisations of the operators s^a (0 < |a| < 2) of a controller.
+
+Each operator becomes an :class:`OperatorDesign` (immutable coefficients,
+cached per order, sample time and implementation) and, in a running
+controller, an :class:`OperatorState` (its states). All realisations cost a
+fixed number of float operations per sample except the Grunwald-Letnikov
+form with ``memory = 0`` (full memory, for comparison only).
+
+Methods (``[implementation] method``):
+
+* ``fit`` (default for fopid): a direct discrete design, n = ``order`` real
+  zero/pole pairs fitted by least squares to (jw)^a at z = e^{jw ts} over
+  [w_low, w_high] (:func:`pservo.fractional.approx.fit_power`), the gain above
+  the band capped at ``high_gain_cap`` times |(jw)^a| up to Nyquist. For
+  a <= -1 a trapezoidal accumulator (exact Tustin integral) carries the -1.
+  Measured at ts = 1 ms on [0.1, 300] rad/s with order 8: s^1.134 within
+  0.016 dB / 0.19 deg, s^-0.011 within 0.0004 dB / 0.006 deg; the paper's
+  FOPID within the issue's 0.1 dB / 0.5 deg (bench/controller.py).
+* ``oustaloup`` / ``refined-oustaloup``: the continuous approximation over
+  [w_low, w_high] with ``order`` zero/pole pairs (refined: + 2), mapped by
+  Tustin prewarped at w_high. The integer part of an order in (1, 2) is a
+  Tustin differentiator w_f s / (s + w_f), w_f = ``derivative_filter`` or, when
+  that is 0, min(10 w_high, pi / (2 ts)). Oustaloup's edge errors (about half
+  the phase at the band edges) make these the less accurate choices.
+* ``grunwald-letnikov``: y_n = ts^-a sum_{j=0}^{L} w_j x_{n-j},
+  w_0 = 1, w_j = w_{j-1} (1 - (a + 1)/j) (Podlubny 1999, ch. 7), first order in
+  ts; ``memory`` = L samples (short-memory principle), 0 = full memory (cost
+  grows with every sample: shown in the bench to say why it is not used).
+* ``tustin`` (pid): trapezoidal integral and Tustin of Kd w_f s / (s + w_f),
+  w_f = ``derivative_filter`` (default 1000 rad/s).
+
+Realisation: a cascade of first-order sections (the real-root special case
+of second-order sections) in the scaled form
+y = x + r v, v <- v + c (x - v), with c = 1 - p and r = (p - q)/(1 - p) for
+(1 - q z^-1)/(1 - p z^-1): every state is of the size of the signal and the
+pole enters as 1 - p, so roots within 1e-5 of z = 1 keep their precision in
+single precision too. Plain Python floats: cheaper than numpy at this size.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+from itertools import islice
+from operator import mul
+
+import numpy as np
+
+from pservo.controllers.params import Implementation
+from pservo.errors import BadInput
+from pservo.fractional.approx import RationalApprox, fit_power, oustaloup, refined_oustaloup, tustin
+from pservo.fractional.fotf import FOTF
+
+
+@dataclass(frozen=True)
+class OperatorDesign:
+    """Coefficients of one operator s^a at sample time ts (s)."""
+
+    a: float
+    ts: float
+    kind: str  #: "sections" or "gl"
+    gain: float = 1.0
+    r: tuple[float, ...] = ()
+    c: tuple[float, ...] = ()
+    integrator: bool = False  #: a trapezoidal accumulator follows the sections
+    gl_weights: tuple[float, ...] = ()  #: Grunwald-Letnikov weights times ts^-a
+    full_memory: bool = False
+    approx: RationalApprox | None = None  #: the rational part, with its measured errors
+
+    @property
+    def states(self) -> int:
+        if self.kind == "gl":
+            return len(self.gl_weights)
+        return len(self.r) + (2 if self.integrator else 0)
+
+    def freqresp(self, w) -> np.ndarray:
+        """Frequency response of the discrete operator at z = e^{jw ts}, w in rad/s."""
+        w = np.asarray(w, dtype=float)
+        zi = np.exp(-1j * w * self.ts)
+        if self.kind == "gl":
+            if self.full_memory:  # the whole binomial series: ts^-a (1 - z^-1)^a
+                return self.ts ** (-self.a) * (1.0 - zi) ** self.a
+            return np.polyval(np.asarray(self.gl_weights[::-1]), zi)
+        h = np.full(w.shape, self.gain, dtype=complex)
+        for r, c in zip(self.r, self.c):
+            h = h * (1.0 + r * c * zi / (1.0 - (1.0 - c) * zi))
+        if self.integrator:
+            h = h * (self.ts / 2.0) * (1.0 + zi) / (1.0 - zi)
+        return h
+
+
+def _sections_from(approx: RationalApprox) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    if len(approx.zeros) != len(approx.poles):
+        raise ValueError("a section cascade needs as many zeros as poles")
+    e = np.asarray(approx.one_minus_zeros, dtype=float)
+    c = np.asarray(approx.one_minus_poles, dtype=float)
+    return tuple(float(x) for x in (e - c) / c), tuple(float(x) for x in c)
+
+
+def _rolloff(ts: float, w_f: float, differentiate: bool) -> RationalApprox:
+    """Tustin of w_f/(s + w_f) (or w_f s/(s + w_f)), prewarped at w_f."""
+    target = FOTF.s_power(1.0) if differentiate else FOTF.constant(1.0)
+    zeros = [0.0] if differentiate else []
+    top = min(w_f, 0.9 * math.pi / ts)
+    cont = RationalApprox(zeros, [-w_f], w_f, target, top / 100, top, "first-order roll-off")
+    return tustin(cont, ts, top)
+
+
+def _combine(parts: list[RationalApprox], ts: float, a: float, w_low: float, w_high: float, method: str) -> RationalApprox:
+    e = np.concatenate([p.one_minus_zeros for p in parts])
+    c = np.concatenate([p.one_minus_poles for p in parts])
+    gain = float(np.prod([p.gain for p in parts]))
+    return RationalApprox(1.0 - e, 1.0 - c, gain, FOTF.s_power(a), w_low, w_high, method, ts, e, c)
+
+
+@lru_cache(maxsize=512)
+def design_operator(a: float, ts: float, impl: Implementation) -> OperatorDesign:
+    """The discrete realisation of s^a (0 < |a| < 2) at sample time ts (s), cached."""
+    if not (0 < abs(a) < 2):
+        raise BadInput(f"operator order {a} is outside (0, 2) in magnitude")
+    method = impl.method
+    if method == "grunwald-letnikov":
+        length = impl.memory + 1 if impl.memory > 0 else 1
+        weights = [1.0]
+        for j in range(1, length):
+            weights.append(weights[-1] * (1.0 - (a + 1.0) / j))
+        scale = ts ** (-a)
+        return OperatorDesign(a, ts, "gl", gl_weights=tuple(scale * x for x in weights), full_memory=impl.memory == 0)
+
+    integrator = False
+    rest = a
+    if method == "tustin" or a <= -1:
+        if a <= -1:
+            integrator, rest = True, a + 1.0
+    parts: list[RationalApprox] = []
+    w_f = impl.derivative_filter
+    if method == "tustin":
+        if abs(rest) not in (0.0, 1.0):
+            raise BadInput(f"the tustin (pid) implementation runs orders 1 and -1 only, not {a}")
+        if rest == 1.0:
+            parts.append(_rolloff(ts, w_f if w_f > 0 else 1000.0, differentiate=True))
+    elif rest != 0.0:
+        if method == "fit":
+            parts.append(fit_power(rest, impl.w_low, impl.w_high, impl.order, ts, high_gain_cap=impl.high_gain_cap))
+            if rest > 0 and w_f > 0:
+                parts.append(_rolloff(ts, w_f, differentiate=False))
+        else:
+            design = oustaloup if method == "oustaloup" else refined_oustaloup
+            frac = rest
+            if rest >= 1:
+                frac = rest - 1.0
+                wd = w_f if w_f > 0 else min(10 * impl.w_high, math.pi / (2 * ts))
+                parts.append(_rolloff(ts, wd, differentiate=True))
+            elif rest > 0 and w_f > 0:
+                parts.append(_rolloff(ts, w_f, differentiate=False))
+            if frac != 0.0:
+                cont = design(frac, impl.w_low, impl.w_high, impl.order)
+                parts.append(tustin(cont, ts, impl.w_high))
+    if not parts:
+        r, c, gain, approx = (), (), 1.0, None
+    else:
+        approx = _combine(parts, ts, rest, impl.w_low, min(impl.w_high, 0.99 * math.pi / ts), method)
+        r, c = _sections_from(approx)
+        gain = approx.gain
+    return OperatorDesign(a, ts, "sections", gain, r, c, integrator, approx=approx)
+
+
+class OperatorState:
+    """The running states of one operator; ``step`` computes, ``commit`` accepts."""
+
+    __slots__ = ("design", "k", "r", "c", "n", "v", "v_new", "acc", "acc_new", "xprev", "xprev_new", "hist", "w", "y")
+
+    def __init__(self, design: OperatorDesign, k: float):
+        self.design = design
+        self.k = k * design.gain if design.kind == "sections" else k
+        self.r, self.c = design.r, design.c
+        self.n = len(design.r)
+        self.w = design.gl_weights
+        self.reset()
+
+    def reset(self) -> None:
+        self.v = [0.0] * self.n
+        self.v_new = [0.0] * self.n
+        self.acc = self.acc_new = 0.0
+        self.xprev = self.xprev_new = 0.0
+        self.hist = []  # GL: most recent input first
+        self.y = 0.0
+
+    def step(self, x: float) -> float:
+        """Output for input x (the new states are kept aside until :meth:`commit`)."""
+        if self.design.kind == "gl":
+            self.xprev_new = x
+            w = self.w
+            if self.design.full_memory and len(self.hist) + 1 > len(w):
+                self._extend_weights(len(self.hist) + 1)
+                w = self.w
+            return self.k * (w[0] * x + sum(map(mul, islice(w, 1, None), self.hist)))
+        v, vn, r, c = self.v, self.v_new, self.r, self.c
+        for i in range(self.n):
+            vi = v[i]
+            y = x + r[i] * vi
+            vn[i] = vi + c[i] * (x - vi)
+            x = y
+        if self.design.integrator:
+            self.acc_new = self.acc + (self.design.ts * 0.5) * (x + self.xprev)
+            self.xprev_new = x
+            x = self.acc_new
+        return self.k * x
+
+    def commit(self, y: float) -> None:
+        self.y = y
+        if self.design.kind == "gl":
+            self.hist.insert(0, self.xprev_new)
+            if not self.design.full_memory and len(self.hist) >= len(self.w):
+                self.hist.pop()
+            return
+        self.v, self.v_new = self.v_new, self.v
+        self.acc, self.xprev = self.acc_new, self.xprev_new
+
+    def _extend_weights(self, length: int) -> None:
+        a = self.design.a
+        w = list(self.w)
+        scale = self.design.ts ** (-a)
+        raw = w[-1] / scale
+        for j in range(len(w), max(length, 2 * len(w))):
+            raw *= 1.0 - (a + 1.0) / j
+            w.append(scale * raw)
+        self.w = tuple(w)
+
+    def dc_gain(self) -> float:
+        """Steady-state output per unit constant input (inf with an accumulator)."""
+        if self.design.integrator:
+            return math.inf
+        if self.design.kind == "gl":
+            return self.k * math.fsum(self.w)
+        g = self.k
+        for r in self.r:
+            g *= 1.0 + r
+        return g
+
+    def preload(self, x0: float, y0: float | None = None) -> None:
+        """States of a constant input x0 held forever; with an accumulator, one
+        that makes the next output y0 (bumpless start)."""
+        if self.design.kind == "gl":
+            self.hist = [x0] * (len(self.w) - 1)
+            self.y = self.dc_gain() * x0
+            return
+        x = x0
+        for i in range(self.n):
+            self.v[i] = x
+            x = x * (1.0 + self.r[i])
+        if self.design.integrator:
+            target = (y0 if y0 is not None else 0.0) / self.k
+            self.xprev = x
+            self.acc = target - self.design.ts * x  # the next step adds ts/2 (x + x)
+            self.y = y0 if y0 is not None else 0.0
+        else:
+            self.y = self.k * x

@@ -1,0 +1,157 @@
+"""The real-time controller: a sum of terms k s^a on the error, per sample.
+
+u = kp e + sum_i ki_i I_i(e) + sum_j kd_j D_j(d), e = reference - measurement,
+d = e (default, as the paper) or -measurement (``derivative_on =
+"measurement"``: no derivative kick on reference steps), each I_i / D_j a
+discrete realisation of s^a (:mod:`pservo.controllers.realise`).
+
+Saturation and anti-windup: the command is clamped to [u_min, u_max] (V
+relative to the valve centre). Anti-windup is by *clamping* (conditional
+integration): when the unclamped command lies beyond a limit and the error
+drives it further that way, the integral and fractional-integral terms are
+not advanced that sample (their states and output are held).
+
+Bumpless start: ``reset(measurement, output)`` makes the first command equal
+``output``: on the first update every operator is preloaded with the states of
+its first input held constant (no derivative kick), and the first integral
+term is set so that the total equals ``output``. ``reset()`` without a
+measurement starts from zero states.
+
+Cost: construction is cheap (parameters only); the operator coefficients are
+designed on first use and cached per (order, ts, implementation), so changing
+gains never redesigns. ``update`` costs a fixed number of float operations.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from pservo.controllers.base import Controller
+from pservo.controllers.params import ControllerParams
+from pservo.controllers.realise import OperatorState, design_operator
+from pservo.fractional import FOTF
+
+
+class SumOfPowersController(Controller):
+    """A PID, a PI^lambda D^mu or any sum of k s^a, as a discrete real-time filter."""
+
+    def __init__(self, params: ControllerParams):
+        params.check()
+        self.params = params
+        self.ts = float(params.ts)
+        self.u_min = float(params.u_min)
+        self.u_max = float(params.u_max)
+        terms = params.power_terms()
+        self.kp = math.fsum(k for k, a in terms if a == 0.0)
+        self._int_terms = [(k, a) for k, a in terms if a < 0]
+        self._der_terms = [(k, a) for k, a in terms if a > 0]
+        self._on_measurement = params.derivative_on == "measurement"
+        self._ints: list[OperatorState] | None = None
+        self._ders: list[OperatorState] | None = None
+        self._pending: tuple[float, float] | None = None
+        self._i_out = 0.0
+
+    # design (lazy) ----------------------------------------------------------
+    def _build(self) -> None:
+        impl = self.params.implementation
+        self._ints = [OperatorState(design_operator(a, self.ts, impl), k) for k, a in self._int_terms]
+        self._ders = [OperatorState(design_operator(a, self.ts, impl), k) for k, a in self._der_terms]
+
+    @property
+    def operators(self) -> list[OperatorState]:
+        if self._ints is None:
+            self._build()
+        return self._ints + self._ders
+
+    # Controller -------------------------------------------------------------
+    def reset(self, measurement: float | None = None, output: float = 0.0) -> None:
+        for op in self.operators:
+            op.reset()
+        self._i_out = 0.0
+        self._pending = None if measurement is None else (float(measurement), float(output))
+
+    def _bumpless(self, e: float, measurement: float) -> None:
+        _, output = self._pending
+        self._pending = None
+        d_in = -measurement if self._on_measurement else e
+        d_sum = 0.0
+        for op in self._ders:
+            op.preload(d_in)
+            d_sum += op.y
+        wanted = min(max(output, self.u_min), self.u_max) - self.kp * e - d_sum
+        ints = self._ints
+        for op in ints[1:]:
+            op.preload(e)
+            wanted -= op.y
+        if ints:
+            first = ints[0]
+            if first.design.integrator:
+                first.preload(e, wanted)
+            else:
+                g = first.dc_gain()
+                first.preload(wanted / g if g != 0 else 0.0)
+        self._i_out = sum(op.y for op in ints)
+
+    def update(self, reference: float, measurement: float) -> float:
+        if self._ints is None:
+            self._build()
+        e = reference - measurement
+        if self._pending is not None:
+            self._bumpless(e, measurement)
+        d_in = -measurement if self._on_measurement else e
+        d = 0.0
+        for op in self._ders:
+            y = op.step(d_in)
+            op.commit(y)
+            d += y
+        u_pd = self.kp * e + d
+        ints = self._ints
+        if ints:
+            i_new = 0.0
+            outs = []
+            for op in ints:
+                y = op.step(e)
+                outs.append(y)
+                i_new += y
+            u = u_pd + i_new
+            if (u > self.u_max and e > 0.0) or (u < self.u_min and e < 0.0):
+                u = u_pd + self._i_out  # clamping: hold the integrals
+            else:
+                for op, y in zip(ints, outs):
+                    op.commit(y)
+                self._i_out = i_new
+        else:
+            u = u_pd
+        if u > self.u_max:
+            return self.u_max
+        if u < self.u_min:
+            return self.u_min
+        return u
+
+    def describe(self) -> dict:
+        data = self.params.to_dict()
+        data["expression"] = str(self.ideal_tf())
+        data["states"] = sum(op.design.states for op in self.operators)
+        errors = [op.design.approx for op in self.operators if op.design.approx is not None]
+        if errors:
+            data["operator_max_mag_db"] = max(x.max_mag_db for x in errors)
+            data["operator_max_phase_deg"] = max(x.max_phase_deg for x in errors)
+        return data
+
+    # frequency domain -------------------------------------------------------
+    def ideal_tf(self) -> FOTF:
+        """The ideal continuous C(s)."""
+        return self.params.ideal_tf()
+
+    def discrete_freqresp(self, w) -> np.ndarray:
+        """Response of the implemented filter at z = e^{jw ts} (from the error; w in rad/s)."""
+        w = np.asarray(w, dtype=float)
+        h = np.full(w.shape, self.kp, dtype=complex)
+        for (k, _), op in zip(self._int_terms + self._der_terms, self.operators):
+            h = h + k * op.design.freqresp(w)
+        return h
+
+    def __repr__(self) -> str:
+        return f"SumOfPowersController({self.ideal_tf()}, ts={self.ts})"
