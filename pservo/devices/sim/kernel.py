@@ -91,9 +91,9 @@ def _edge_flow(c, pa, pb, par):
 
 @njit(cache=True)
 def _chamber_rate(p_ch, volume, volume_rate, q_supply, q_exhaust, par):
-    q_in = max(q_supply, 0.0) + max(-q_exhaust, 0.0)
-    q_out = max(-q_supply, 0.0) + max(q_exhaust, 0.0)
-    return par[RT] / volume * (par[A_IN] * q_in - par[A_OUT] * q_out) - par[A_WORK] * p_ch * volume_rate / volume
+    q = q_supply - q_exhaust
+    alpha = par[A_IN] if q > 0.0 else par[A_OUT]
+    return par[RT] / volume * alpha * q - par[A_WORK] * p_ch * volume_rate / volume
 
 
 @njit(cache=True)

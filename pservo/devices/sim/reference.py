@@ -83,13 +83,21 @@ def edge_flow(c: float, pa: float, pb: float, p: SimParams) -> float:
 
 
 def chamber_rate(p_ch: float, volume: float, volume_rate: float, q_supply: float, q_exhaust: float, p: SimParams) -> float:
-    """dp/dt of a chamber (Pa/s), Richer and Hurmuzlu with the temperature held at Ts:
-    (R Ts / V)(a_in q_in - a_out q_out) - a p V' / V. q_supply flows in from the
-    supply edge, q_exhaust out through the exhaust edge (either may be negative)."""
-    q_in = max(q_supply, 0.0) + max(-q_exhaust, 0.0)
-    q_out = max(-q_supply, 0.0) + max(q_exhaust, 0.0)
+    """dp/dt of a chamber (Pa/s) after Richer and Hurmuzlu, temperature held at Ts:
+    (R Ts / V) a_q q - a p V' / V, with q = q_supply - q_exhaust the net mass flow
+    in (kg/s) and a_q = a_in when it charges the chamber, a_out when it empties it.
+
+    The polytropic coefficient is chosen by the sign of the *net* flow, not
+    applied to the in- and out-flows separately: with the temperature held at
+    Ts, a chamber whose mass stays constant must keep its pressure (p V = m R Ts),
+    while the split form makes the balanced leakage of a centred valve pump the
+    chambers slowly from 552 kPa up to 625 kPa, a drift that slows the P-loop
+    step by 15 % (t63 0.14 s instead of G's 0.126 s). Whenever the valve is
+    open one edge dominates by orders of magnitude and the two forms agree."""
+    q = q_supply - q_exhaust
+    alpha = p.alpha_in if q > 0.0 else p.alpha_out
     rt = p.gas_constant_j_kg_k * p.temperature_k
-    return rt / volume * (p.alpha_in * q_in - p.alpha_out * q_out) - p.alpha_work * p_ch * volume_rate / volume
+    return rt / volume * alpha * q - p.alpha_work * p_ch * volume_rate / volume
 
 
 def pressure_rates(st: SimState, p: SimParams) -> tuple[float, float]:
@@ -183,13 +191,13 @@ def substeps(duration_s: float, substep_s: float) -> tuple[int, float]:
 
 def equilibrium_pressure(p: SimParams) -> float:
     """Chamber pressure (Pa, absolute) at rest with the valve centred: the root of
-    a_in q(supply -> p) = a_out q(p -> exhaust) through the leakage edges, by
-    bisection (60 halvings: to machine precision)."""
+    q(supply -> p) = q(p -> exhaust) through the centred edges, by bisection
+    (60 halvings: to machine precision)."""
     lo, hi = p.p_atm_pa, p.supply_pa
     c = p.leak_m3_s_pa + p.cmax_m3_s_pa * opening(0.0, p)
     for _ in range(60):
         mid = 0.5 * (lo + hi)
-        net = p.alpha_in * edge_flow(c, p.supply_pa, mid, p) - p.alpha_out * edge_flow(c, mid, p.p_atm_pa, p)
+        net = edge_flow(c, p.supply_pa, mid, p) - edge_flow(c, mid, p.p_atm_pa, p)
         lo, hi = (mid, hi) if net > 0 else (lo, mid)
     return 0.5 * (lo + hi)
 
