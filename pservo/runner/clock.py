@@ -1,0 +1,60 @@
+"""Clocks of the loop: a virtual clock (as fast as it computes) and a
+deadline clock that paces the loop against the wall clock.
+
+Deadline scheduling (absolute deadlines d_k = t_0 + k ts on
+``time.perf_counter``, never "sleep ts after the work", so that errors do
+not accumulate): sleep until ``spin_s`` before the deadline, then spin on
+the counter for the rest, because ``time.sleep`` on Linux overshoots by
+50..100 us (timer slack plus wake-up latency) while a spin ends within the
+counter's resolution (well under 1 us). See e.g. the PREEMPT_RT "cyclictest"
+measurement loop, which uses absolute deadlines (clock_nanosleep with
+TIMER_ABSTIME) for the same reason.
+
+``wait(k)`` returns the tick's lateness: its start minus its deadline (s).
+A tick later than the next deadline (lateness >= ts) is an overrun; the
+loop then runs the late ticks back to back, so sample k always belongs to
+the deadline t_0 + k ts.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+
+class VirtualClock:
+    """No pacing: the device's virtual clock advances ts per tick. Lateness is NaN."""
+
+    paced = False
+
+    def start(self) -> None:
+        pass
+
+    def wait(self, k: int) -> float:
+        return math.nan
+
+
+class DeadlineClock:
+    """Wall-clock pacing with absolute deadlines (see the module docstring)."""
+
+    paced = True
+
+    def __init__(self, ts_s: float, spin_s: float = 200e-6):
+        self.ts = float(ts_s)
+        self.spin = float(spin_s)
+        self._t0 = 0.0
+
+    def start(self) -> None:
+        # The first deadline one sample from now leaves time to settle into the schedule.
+        self._t0 = time.perf_counter() + self.ts
+
+    def wait(self, k: int) -> float:
+        deadline = self._t0 + k * self.ts
+        now = time.perf_counter()
+        remaining = deadline - now - self.spin
+        if remaining > 0:
+            time.sleep(remaining)
+        now = time.perf_counter()
+        while now < deadline:
+            now = time.perf_counter()
+        return now - deadline

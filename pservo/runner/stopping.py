@@ -1,0 +1,59 @@
+"""Stopping rules of a run (design.md "Stopping").
+
+- Ctrl-C (SIGINT) once, or SIGTERM once: :attr:`StopRequest.requested`
+  becomes true; the loop notices it at the end of the current sample and
+  makes the orderly stop (valve to centre, last sample, metrics, file closed
+  as ``aborted``).
+- A second signal raises :class:`HurryStop` wherever the program is; the
+  runner then skips what is left of the orderly stop but still centres the
+  valve and marks the file.
+
+Handlers are installed only in the main thread (Python delivers signals
+there) and the previous ones are restored when the run ends.
+"""
+
+from __future__ import annotations
+
+import signal
+import threading
+from contextlib import contextmanager
+
+
+class HurryStop(BaseException):
+    """A second interrupt: stop now (BaseException so that no ``except Exception`` swallows it)."""
+
+
+class StopRequest:
+    """A request to stop at the end of the current sample (from a signal or from code)."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self.reason = ""
+        self.signals = 0
+
+    def request(self, reason: str) -> None:
+        if not self.requested:
+            self.requested = True
+            self.reason = reason
+
+    def _on_signal(self, signum, frame) -> None:
+        self.signals += 1
+        name = signal.Signals(signum).name
+        if self.signals == 1:
+            self.request(f"interrupted by {name}" + (" (Ctrl-C)" if signum == signal.SIGINT else ""))
+        else:
+            raise HurryStop(f"second interrupt ({name})")
+
+
+@contextmanager
+def stop_on_signals(stop: StopRequest, signums=(signal.SIGINT, signal.SIGTERM)):
+    """Route SIGINT and SIGTERM to ``stop`` for the duration of the block."""
+    if threading.current_thread() is not threading.main_thread():
+        yield stop
+        return
+    previous = {s: signal.signal(s, stop._on_signal) for s in signums}
+    try:
+        yield stop
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
