@@ -276,9 +276,15 @@ def refined_oustaloup(a: float, w_low: float, w_high: float, n: int = 9, b: floa
     _check_order(a)
     _check_band(w_low, w_high)
     _check_states(n)
-    if a < 0:  # the correction has an unstable pole for a < 0: invert the design for -a
+    if a < 0:
+        # The correction has an unstable pole for a < 0: invert the design for -a.
+        # Its zero at s = 0 would become an integrator; it is moved to
+        # w_low / 1000, which changes |H| in the band by less than 1e-6 relative.
         pos = refined_oustaloup(-a, w_low, w_high, n, b, d)
-        return RationalApprox(pos.poles, pos.zeros, 1.0 / pos.gain, FOTF.s_power(a), w_low, w_high, pos.method)
+        zeros = np.where(pos.zeros == 0.0, -w_low * 1e-3, pos.zeros)
+        inv = RationalApprox(zeros, pos.poles, 1.0, FOTF.s_power(-a), w_low, w_high, pos.method)
+        k = _centred_gain(inv.zeros, inv.poles, -a, w_low, w_high)
+        return RationalApprox(inv.poles, inv.zeros, 1.0 / k, FOTF.s_power(a), w_low, w_high, pos.method)
     wz, wp = _oustaloup_roots(a, w_low, w_high, n)
     # correction numerator d s^2 + b w_h s = d s (s + b w_h / d)
     cz = np.array([0.0, -b * w_high / d])
@@ -368,7 +374,6 @@ def fit_power(
             return out - np.sum(np.log(s[:, None] + vp[None, :]), axis=1)
 
         x0 = np.r_[np.log(wz), np.log(wp), 0.0]
-        residual_hf = None
     else:
         zi = np.exp(-1j * w * ts)
         d = 1.0 - zi
@@ -378,35 +383,53 @@ def fit_power(
         d_hf = 1.0 - zi_hf
         cap_log = a * np.log(w_hf) + math.log(high_gain_cap)
 
-        def one_minus(u):
-            return _one_minus(u)
-
         def log_h(x, dd, zz):
-            e, c, lg = one_minus(x[:n]), one_minus(x[n : 2 * n]), x[-1]
-            out = lg + np.sum(np.log(dd[:, None] + e[None, :] * zz[:, None]), axis=1)
-            return out - np.sum(np.log(dd[:, None] + c[None, :] * zz[:, None]), axis=1)
+            e, c, lg = _one_minus(x[:n]), _one_minus(x[n : 2 * n]), x[-1]
+            fz = dd[:, None] + e[None, :] * zz[:, None]
+            fp = dd[:, None] + c[None, :] * zz[:, None]
+            out = lg + np.sum(np.log(fz), axis=1) - np.sum(np.log(fp), axis=1)
+            # d log f / du = z^-1 (d(1-p)/du) / f, d(1-p)/du = -(1-p)(1 - (1-p)/2)
+            jac = np.empty((len(dd), 2 * n + 1), dtype=complex)
+            jac[:, :n] = zz[:, None] * (-e * (1 - e / 2))[None, :] / fz
+            jac[:, n : 2 * n] = -zz[:, None] * (-c * (1 - c / 2))[None, :] / fp
+            jac[:, -1] = 1.0
+            return out, jac
 
         def model_log(x):
-            return log_h(x, d, zi)
+            return log_h(x, d, zi)[0]
 
         def residual_hf(x):
             if a <= 0:
-                return np.zeros(0)
-            excess = np.real(log_h(x, d_hf, zi_hf)) - cap_log
-            return 3.0 * np.maximum(excess, 0.0)
+                return np.zeros(0), np.zeros((0, 2 * n + 1))
+            val, jac = log_h(x, d_hf, zi_hf)
+            excess = np.real(val) - cap_log
+            active = excess > 0
+            return 3.0 * np.where(active, excess, 0.0), 3.0 * np.where(active[:, None], np.real(jac), 0.0)
 
         # Tustin corner w -> u = log(K / w): 1 - p = 2 w / (K + w)
         x0 = np.r_[np.log(k_t / wz), np.log(k_t / wp), 0.0]
 
     def residual(x):
-        err = model_log(x) - target_log
-        parts = [err.real, err.imag]
-        if residual_hf is not None:
-            parts.append(residual_hf(x))
-        return np.concatenate(parts)
+        if ts is None:
+            err = model_log(x) - target_log
+            return np.concatenate([err.real, err.imag])
+        val, _ = log_h(x, d, zi)
+        err = val - target_log
+        return np.concatenate([err.real, err.imag, residual_hf(x)[0]])
+
+    def jacobian(x):
+        if ts is None:
+            vz, vp = np.exp(x[:n]), np.exp(x[n : 2 * n])
+            jac = np.empty((len(w), 2 * n + 1), dtype=complex)
+            jac[:, :n] = vz[None, :] / (s[:, None] + vz[None, :])
+            jac[:, n : 2 * n] = -vp[None, :] / (s[:, None] + vp[None, :])
+            jac[:, -1] = 1.0
+            return np.vstack([jac.real, jac.imag])
+        _, jac = log_h(x, d, zi)
+        return np.vstack([jac.real, jac.imag, residual_hf(x)[1]])
 
     x0[-1] = -float(np.mean(np.real(model_log(x0) - target_log)))
-    sol = least_squares(residual, x0, method="trf", x_scale="jac", max_nfev=400 * (2 * n + 1))
+    sol = least_squares(residual, x0, jac=jacobian, method="trf", x_scale="jac", max_nfev=300)
     x = sol.x
     if ts is None:
         vz, vp = np.exp(x[:n]), np.exp(x[n : 2 * n])
