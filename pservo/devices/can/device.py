@@ -1,0 +1,272 @@
+"""``can``: a rig over python-can (the master side of the I/O node).
+
+Two modes, named by the rig file's ``[can] mode``:
+
+- ``free`` (real rigs, the separate-process emulator): the node sends a sensor
+  frame every sample period; :meth:`read` drains the bus without blocking and
+  returns the latest values, ``Sample.age`` = wall time since the latest sensor
+  frame was received (the interface's receive timestamp when it is on the wall
+  clock, else the time we took it off the bus).
+- ``lockstep`` (deterministic tests): like a SYNC-driven CANopen node.
+  :meth:`command` sends the valve frame and a SYNC with counter k; the node
+  applies the command, steps one sample time and answers with a sensor frame
+  whose counter echoes k. :meth:`read` waits (at most ``reply_timeout_s``) for
+  that frame; a missing or late one leaves the previous values, and
+  ``Sample.age`` = (ticks since the last fresh frame) x ``sample_time_s``, so
+  the watchdog sees the same ages on every run. ``Sample.t`` = tick x sample time.
+
+Only frames with the layout's ids are used; others are ignored (counted). A
+bus-off error frame (SocketCAN's CAN_ERR_BUSOFF) or a failing send raises
+DeviceError. The valve-centre command is sent on every close (the base class's
+``close`` calls ``centre``), and before giving up when the node never answers.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import can
+
+from pservo.devices.base import Device, Sample, ValveRange
+from pservo.devices.can.config import CanConfig, parse_can_section
+from pservo.devices.can.layout import NMT_STATES, Layout, Received, make_layout
+from pservo.errors import BadInput, DeviceError
+
+_DRAIN_MAX = 10_000  # frames taken off the bus per read at most (a flood cannot hang the loop)
+
+
+def open_bus(config: CanConfig) -> can.BusABC:
+    """``can.Bus`` for the rig; BadInput for an unknown interface, DeviceError if it cannot be opened."""
+    kwargs = config.bus_kwargs()
+    try:
+        return can.Bus(**kwargs)
+    except (NotImplementedError, can.CanInterfaceNotImplementedError) as exc:
+        if "msgpack" in str(exc):
+            raise DeviceError(f"CAN interface {config.interface!r} needs the msgpack package") from None
+        raise BadInput(f"{config.where} [can]: python-can has no interface {config.interface!r}") from None
+    except ImportError as exc:
+        raise DeviceError(f"CAN interface {config.interface!r} cannot be loaded: {exc}") from None
+    except (can.CanError, OSError, ValueError, TypeError) as exc:
+        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise DeviceError(f"CAN interface {config.interface!r} channel {config.channel!r} cannot be opened: {first}") from None
+
+
+class CanDevice(Device):
+    """The rig's I/O node on a CAN bus. ``bus``: an open python-can bus to use
+    (not shut down on close), else one is opened from the config."""
+
+    kind = "can"
+    virtual_clock = False
+
+    def __init__(
+        self,
+        config: CanConfig,
+        valve: ValveRange | None = None,
+        *,
+        bus: can.BusABC | None = None,
+        layout: Layout | None = None,
+        rig=None,
+    ):
+        super().__init__(valve)
+        self.rig = rig  #: the rig description it was opened from, if any
+        self.config = config
+        self.layout = layout if layout is not None else make_layout(config)
+        self._own_bus = bus is None
+        self._bus = bus if bus is not None else open_bus(config)
+        self._ts = config.sample_time_s
+        self._t0 = time.monotonic()
+        self._values = {q: math.nan for q in ("position", "p1", "p2")}
+        self._have = False
+        self._last_fresh = -math.inf  # monotonic time of the latest sensor frame (free mode)
+        self._tick = 0  # lockstep: SYNCs sent
+        self._fresh_tick = -1  # lockstep: tick of the latest fresh frame
+        self._failure: str | None = None  # a bus failure already reported
+        self._cmd_counter = 0
+        self.stats = {"frames": 0, "sensor_frames": 0, "ignored": 0, "malformed": 0, "stale": 0, "error_frames": 0}
+        self.node_state: int | None = None
+        self._node_seen = -math.inf
+        try:
+            self._connect()
+        except BaseException:
+            self._abandon()
+            raise
+
+    # opening and closing ------------------------------------------------------
+    def _connect(self) -> None:
+        """Ask the node to start and wait for its first sensor frame (tick 0)."""
+        if self.layout.has_start:
+            self._send(self.layout.start_frame())
+        deadline = time.monotonic() + self.config.open_timeout_s
+        while not self._have:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise DeviceError(
+                    f"no sensor frame from the CAN node on {self.config.interface} {self.config.channel!r} "
+                    f"within {self.config.open_timeout_s:g} s (is the rig or `pservo emulate` running?)"
+                )
+            self._take(self._recv(remaining))
+            self._check_bus()
+        self._fresh_tick = 0
+
+    def _abandon(self) -> None:
+        """Opening failed: still send the centre command, then release the bus."""
+        try:
+            self._bus.send(self.layout.command_frame(self.valve.centre_v), timeout=0.1)
+        except Exception:  # the bus may be the reason we are here
+            pass
+        self._closed = True
+        self._close()
+
+    def _close(self) -> None:
+        if self._own_bus:
+            try:
+                self._bus.shutdown()
+            except Exception:  # shutting down a failed bus must not hide why it failed
+                pass
+
+    def close(self) -> None:
+        try:
+            super().close()
+        except DeviceError:
+            if self._failure is None:  # a new failure while centring: report it
+                raise
+
+    # bus I/O --------------------------------------------------------------------
+    def _send(self, msg: can.Message) -> None:
+        try:
+            self._bus.send(msg, timeout=0.05)
+        except (can.CanError, OSError) as exc:
+            self._failure = self._failure or f"CAN send failed: {exc}"
+            raise DeviceError(f"CAN bus {self.config.channel!r}: send failed: {exc}") from None
+
+    def _recv(self, timeout: float) -> can.Message | None:
+        try:
+            return self._bus.recv(timeout)
+        except (can.CanError, OSError) as exc:
+            self._failure = self._failure or f"CAN receive failed: {exc}"
+            raise DeviceError(f"CAN bus {self.config.channel!r}: receive failed: {exc}") from None
+
+    def _arrival(self, msg: can.Message) -> float:
+        """Monotonic time the frame arrived: from its receive timestamp if that is on the
+        wall clock (virtual, udp_multicast, socketcan), else now."""
+        now_wall, now = time.time(), time.monotonic()
+        ts = msg.timestamp
+        if ts and 0.0 <= now_wall - ts < 60.0:
+            return now - (now_wall - ts)
+        return now
+
+    def _take(self, msg: can.Message | None) -> None:
+        if msg is None:
+            return
+        self.stats["frames"] += 1
+        got: Received | None = self.layout.classify(msg)
+        if got is None or got.kind in ("command", "sync", "start"):  # others' frames, or our own echoed back
+            self.stats["ignored"] += 1
+            return
+        if got.kind == "bus_off":
+            self.stats["error_frames"] += 1
+            self._failure = self._failure or "bus-off"
+            return
+        if got.kind == "error":
+            self.stats["error_frames"] += 1
+            return
+        if got.kind == "malformed":
+            self.stats["malformed"] += 1
+            return
+        if got.kind == "heartbeat":
+            self.node_state = got.state
+            self._node_seen = time.monotonic()
+            return
+        # sensors
+        if self.config.lockstep and self._have:
+            if got.counter != self._counter(self._tick):
+                self.stats["stale"] += 1  # an answer to an earlier SYNC, arriving late
+                return
+            self._fresh_tick = self._tick
+        self._values.update(got.values)
+        self._have = True
+        self._last_fresh = self._arrival(msg)
+        self.stats["sensor_frames"] += 1
+
+    def _check_bus(self) -> None:
+        if self._failure is not None:
+            raise DeviceError(f"CAN bus {self.config.channel!r}: {self._failure}")
+
+    @staticmethod
+    def _counter(tick: int) -> int:
+        """SYNC counter of a tick: 1..255 (0 is the answer to the start request)."""
+        return 0 if tick == 0 else (tick - 1) % 255 + 1
+
+    # Device hooks -------------------------------------------------------------------
+    def _read(self) -> Sample:
+        self._check_bus()
+        if self.config.lockstep:
+            deadline = time.monotonic() + self.config.reply_timeout_s
+            while self._fresh_tick < self._tick:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    break
+                self._take(self._recv(remaining))
+                self._check_bus()
+            self._drain()
+            age = (self._tick - self._fresh_tick) * self._ts
+            t = self._tick * self._ts
+        else:
+            self._drain()
+            now = time.monotonic()
+            age = now - self._last_fresh
+            t = now - self._t0
+        self._check_bus()
+        v = self._values
+        return Sample(t=t, position=v["position"], p1=v["p1"], p2=v["p2"], age=age)
+
+    def _drain(self) -> None:
+        for _ in range(_DRAIN_MAX):
+            msg = self._recv(0.0)
+            if msg is None:
+                return
+            self._take(msg)
+
+    def _write(self, valve_v: float) -> None:
+        if self._failure is not None and valve_v != self.valve.centre_v:
+            self._check_bus()  # a failed bus: refuse anything but centre
+        self._cmd_counter = (self._cmd_counter + 1) & 0xFF
+        self._send(self.layout.command_frame(valve_v, self._cmd_counter))
+        if self.config.lockstep:
+            self._tick += 1
+            self._send(self.layout.sync_frame(self._counter(self._tick)))
+
+    # reporting -----------------------------------------------------------------------
+    def link_status(self) -> dict:
+        """What the link looks like: frame counts, node state, heartbeat age (s)."""
+        state = self.node_state
+        return {
+            **self.stats,
+            "node_state": NMT_STATES.get(state, str(state)) if state is not None else None,
+            "heartbeat_age_s": time.monotonic() - self._node_seen if math.isfinite(self._node_seen) else None,
+        }
+
+    def describe(self) -> dict:
+        c = self.config
+        return {
+            "kind": self.kind,
+            "interface": c.interface,
+            "channel": c.channel,
+            "bitrate": c.bitrate,
+            "mode": c.mode,
+            "sample_time_s": c.sample_time_s,
+            **self.layout.describe(),
+            "valve": vars(self.valve),
+            "rig": str(self.rig.path) if self.rig is not None and self.rig.path is not None else None,
+        }
+
+
+def open_can_device(rig, seed: int | None = None, *, bus: can.BusABC | None = None) -> CanDevice:
+    """The CAN device a rig file describes (``--device can``). ``seed`` is unused
+    (a real rig has no randomness of ours); ``bus``: use this open bus instead of
+    opening the rig's interface (tests)."""
+    if rig.kind != "can":
+        raise BadInput(f"rig file {rig.path} describes a {rig.kind!r} rig, not a CAN one")
+    config = parse_can_section(rig.raw, rig.path)
+    return CanDevice(config, rig.valve, bus=bus, rig=rig)

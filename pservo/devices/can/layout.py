@@ -1,0 +1,196 @@
+"""Frame layouts: which CAN frames carry the valve command, the sensors, SYNC,
+the start request and the node's heartbeat, and how their bytes encode values.
+
+Like python-can's ``BusABC``: the public methods (physical units, scaling,
+classification of received frames) are written once here; a layout fills in the
+narrow byte-level hooks. Both the device (master side) and the emulator (node
+side) use the same layout object, so the two ends cannot disagree.
+
+Node states in heartbeats use the CANopen NMT codes for both layouts
+(CiA 301: 0 boot-up, 4 stopped, 5 operational, 127 pre-operational).
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import can
+
+from pservo.devices.can.config import SENSORS, CanConfig, SignalSpec
+from pservo.errors import BadInput
+
+NMT_STATES = {0: "boot-up", 4: "stopped", 5: "operational", 127: "pre-operational"}
+OPERATIONAL = 5
+
+#: SocketCAN error-frame class bit for bus-off (linux/can/error.h, CAN_ERR_BUSOFF).
+CAN_ERR_BUSOFF = 0x00000040
+
+
+@dataclass(frozen=True)
+class Received:
+    """A classified frame. ``kind``: command, sync, start, sensors, heartbeat, bus_off, error."""
+
+    kind: str
+    counter: int = 0
+    valve_v: float = math.nan  #: command: valve (V)
+    values: dict | None = None  #: sensors: physical values (m, Pa)
+    state: int = -1  #: heartbeat: NMT state
+
+
+def bus_off_frame() -> can.Message:
+    """An error frame reporting bus-off, as SocketCAN delivers it to every listener."""
+    return can.Message(arbitration_id=CAN_ERR_BUSOFF, is_error_frame=True, is_extended_id=False, dlc=8, data=bytes(8))
+
+
+class Layout(ABC):
+    """Encode and decode the frames of one I/O node in physical units (V, m, Pa)."""
+
+    name = "layout"
+
+    def __init__(self, config: CanConfig):
+        self.config = config
+        self.signals: dict[str, SignalSpec] = config.signals
+        #: the sensor quantities this rig measures (position, and p1/p2 if mapped)
+        self.sensor_quantities = tuple(q for q in SENSORS if q in self.signals)
+        self._kinds: dict[int, str] = {}  # arbitration id -> frame kind, filled by subclasses
+
+    # ids -------------------------------------------------------------------
+    def _register(self, frame_id: int | None, kind: str) -> None:
+        if frame_id is None:
+            return
+        if frame_id in self._kinds and self._kinds[frame_id] != kind:
+            raise BadInput(f"{self.config.where} [can]: frame id {frame_id:#x} used for both {self._kinds[frame_id]} and {kind}")
+        self._kinds[frame_id] = kind
+
+    @property
+    def has_start(self) -> bool:
+        return self._start_id() is not None
+
+    @property
+    def has_sync(self) -> bool:
+        return self._sync_id() is not None
+
+    def frame_ids(self) -> dict[str, int]:
+        """kind -> arbitration id, for descriptions."""
+        return {kind: fid for fid, kind in self._kinds.items()}
+
+    # master -> node ----------------------------------------------------------
+    def command_frame(self, valve_v: float, counter: int = 0) -> can.Message:
+        spec = self.signals["valve"]
+        return self._message(self._command_id(), self._encode_command(spec.scaling.to_node(valve_v), counter & 0xFF))
+
+    def sync_frame(self, counter: int) -> can.Message:
+        return self._message(self._sync_id(), self._encode_sync(counter & 0xFF))
+
+    def start_frame(self) -> can.Message:
+        return self._message(self._start_id(), self._encode_start())
+
+    # node -> master ----------------------------------------------------------
+    def sensor_frame(self, values: dict, counter: int = 0) -> can.Message:
+        """values: quantity -> physical value (m, Pa); NaN is sent as the node's zero."""
+        node = {}
+        for quantity in self.sensor_quantities:
+            value = values.get(quantity, math.nan)
+            node[quantity] = self.signals[quantity].scaling.to_node(value) if math.isfinite(value) else 0.0
+        return self._message(self._sensor_id(), self._encode_sensors(node, counter & 0xFF))
+
+    def heartbeat_frame(self, state: int = OPERATIONAL, counter: int = 0) -> can.Message | None:
+        fid = self._heartbeat_id()
+        return None if fid is None else self._message(fid, self._encode_heartbeat(state, counter & 0xFF))
+
+    # both sides ----------------------------------------------------------------
+    def classify(self, msg: can.Message) -> Received | None:
+        """What a received frame is, or None for frames of other ids (ignored)."""
+        if msg.is_error_frame:
+            return Received("bus_off" if msg.arbitration_id & CAN_ERR_BUSOFF else "error")
+        if msg.is_remote_frame:
+            return None
+        kind = self._kinds.get(msg.arbitration_id)
+        if kind is None:
+            return None
+        data = bytes(msg.data)
+        try:
+            if kind == "command":
+                node_value, counter = self._decode_command(data)
+                return Received(kind, counter=counter, valve_v=self.signals["valve"].scaling.to_physical(node_value))
+            if kind == "sensors":
+                node, counter = self._decode_sensors(data)
+                values = {q: self.signals[q].scaling.to_physical(v) for q, v in node.items()}
+                return Received(kind, counter=counter, values=values)
+            if kind == "sync":
+                return Received(kind, counter=self._decode_sync(data))
+            if kind == "start":
+                return Received(kind) if self._decode_start(data) else None
+            if kind == "heartbeat":
+                state, counter = self._decode_heartbeat(data)
+                return Received(kind, counter=counter, state=state)
+        except Exception:  # bytes from the bus are outside input: a frame we cannot read never stops us
+            return Received("malformed")
+        return None
+
+    def _message(self, frame_id: int | None, data: bytes) -> can.Message:
+        if frame_id is None:
+            raise RuntimeError(f"layout {self.name} has no such frame")  # callers check has_sync/has_start
+        return can.Message(arbitration_id=frame_id, data=data, is_extended_id=frame_id > 0x7FF)
+
+    # hooks -------------------------------------------------------------------
+    @abstractmethod
+    def _command_id(self) -> int: ...
+
+    @abstractmethod
+    def _sensor_id(self) -> int: ...
+
+    def _sync_id(self) -> int | None:
+        return None
+
+    def _start_id(self) -> int | None:
+        return None
+
+    def _heartbeat_id(self) -> int | None:
+        return None
+
+    @abstractmethod
+    def _encode_command(self, node_value: float, counter: int) -> bytes: ...
+
+    @abstractmethod
+    def _decode_command(self, data: bytes) -> tuple[float, int]: ...
+
+    @abstractmethod
+    def _encode_sensors(self, node_values: dict, counter: int) -> bytes: ...
+
+    @abstractmethod
+    def _decode_sensors(self, data: bytes) -> tuple[dict, int]: ...
+
+    def _encode_sync(self, counter: int) -> bytes:
+        return bytes([counter])
+
+    def _decode_sync(self, data: bytes) -> int:
+        return data[0] if data else 0
+
+    def _encode_start(self) -> bytes:
+        raise NotImplementedError
+
+    def _decode_start(self, data: bytes) -> bool:
+        return False
+
+    def _encode_heartbeat(self, state: int, counter: int) -> bytes:
+        raise NotImplementedError
+
+    def _decode_heartbeat(self, data: bytes) -> tuple[int, int]:
+        raise NotImplementedError
+
+    def describe(self) -> dict:
+        return {"layout": self.name, "frame_ids": {k: hex(v) for k, v in self.frame_ids().items()}}
+
+
+def make_layout(config: CanConfig) -> Layout:
+    """The layout the rig file names (``dbc`` or ``canopen``)."""
+    if config.layout == "dbc":
+        from pservo.devices.can.dbc import DbcLayout
+
+        return DbcLayout(config)
+    from pservo.devices.can.cia401 import Cia401Layout
+
+    return Cia401Layout(config)
