@@ -20,7 +20,7 @@ the defaults, chosen by measurement.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 from pservo.errors import BadInput
@@ -98,8 +98,13 @@ class ControllerParams:
     u_min: float = DEFAULT_U_MIN
     u_max: float = DEFAULT_U_MAX
     derivative_on: str = "error"
-    implementation: Implementation = field(default_factory=Implementation)
+    implementation: Implementation | None = None  #: None: the type's default
     description: str = ""
+
+    def __post_init__(self):
+        if self.implementation is None:
+            default = PID_IMPLEMENTATION if self.type == "pid" else Implementation()
+            object.__setattr__(self, "implementation", default)
 
     def replace(self, **changes) -> "ControllerParams":
         return replace(self, **changes)

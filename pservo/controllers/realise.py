@@ -239,6 +239,40 @@ class OperatorState:
             g *= 1.0 + r
         return g
 
+    def preload_for_output(self, x_in: float, y_target: float) -> None:
+        """States for a bumpless start: the next output, for input x_in, is y_target.
+
+        Sections: the steady state of x_in held constant (no transient), plus
+        the offset put on the slowest section's state, so that the mismatch
+        fades with the longest time constant (1/(ts c_min) s) instead of jumping.
+        The output is affine in that state: two probes give it. With an
+        accumulator, the accumulator takes the mismatch; Grunwald-Letnikov: a
+        constant past input chosen the same way.
+        """
+        if self.design.integrator or self.n == 0 and self.design.kind == "sections":
+            self.preload(x_in, y_target)
+            return
+        if self.design.kind == "gl":
+            self.preload(0.0)
+            y0 = self.step(x_in)
+            self.preload(1.0)
+            y1 = self.step(x_in)
+            self.preload((y_target - y0) / (y1 - y0) if y1 != y0 else 0.0)
+        else:
+            j = min(range(self.n), key=lambda i: self.c[i])
+            self._chain(x_in, j, x_in)
+            y0 = self.step(x_in)
+            self._chain(x_in, j, x_in + 1.0)
+            y1 = self.step(x_in)
+            self._chain(x_in, j, x_in + ((y_target - y0) / (y1 - y0) if y1 != y0 else 0.0))
+        self.y = y_target
+
+    def _chain(self, x: float, j: int, vj: float) -> None:
+        """Every section at the steady state of its input, except section j at vj."""
+        for i in range(self.n):
+            self.v[i] = vj if i == j else x
+            x = x + self.r[i] * self.v[i]
+
     def preload(self, x0: float, y0: float | None = None) -> None:
         """States of a constant input x0 held forever; with an accumulator, one
         that makes the next output y0 (bumpless start)."""

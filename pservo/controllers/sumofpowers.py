@@ -86,12 +86,7 @@ class SumOfPowersController(Controller):
             op.preload(e)
             wanted -= op.y
         if ints:
-            first = ints[0]
-            if first.design.integrator:
-                first.preload(e, wanted)
-            else:
-                g = first.dc_gain()
-                first.preload(wanted / g if g != 0 else 0.0)
+            ints[0].preload_for_output(e, wanted)
         self._i_out = sum(op.y for op in ints)
 
     def update(self, reference: float, measurement: float) -> float:

@@ -1,0 +1,241 @@
+"""Controllers: the per-sample filters against independent references (scipy
+filtering of the same sections, closed-form sums, the exact C_FO(jw)), the
+anti-windup and bumpless behaviour, files and bad input."""
+
+import math
+
+import numpy as np
+import pytest
+import scipy.signal as sig
+
+from pservo.controllers import (
+    ControllerParams,
+    Implementation,
+    SumOfPowersController,
+    load_controller,
+    load_controller_file,
+    save_controller_file,
+)
+from pservo.errors import BadInput
+from pservo.fractional import FOTF
+
+WIDE = dict(u_min=-1e9, u_max=1e9)
+
+
+def run(ctrl, errors):
+    ctrl.reset()
+    return np.array([ctrl.update(float(e), 0.0) for e in errors])
+
+
+def test_shipped_controllers_have_the_papers_gains():
+    pid = load_controller("pid")
+    assert (pid.params.kp, pid.params.ki, pid.params.kd) == (6.786, 0.07022, 0.0216)
+    fo = load_controller("fopid")
+    p = fo.params
+    assert (p.kp, p.ki, p.kd, p.lam, p.mu) == (7.609, 29.365, 0.799, 0.011, 1.134)
+    assert fo.ts == 1e-3 and (fo.u_min, fo.u_max) == (-5.0, 5.0)
+    w = np.array([0.3, 3.0, 30.0])
+    ideal = 7.609 + 29.365 * (1j * w) ** -0.011 + 0.799 * (1j * w) ** 1.134
+    assert np.allclose(fo.ideal_tf().freqresp(w), ideal, rtol=1e-14)
+
+
+def test_expression_equals_the_shipped_fopid():
+    a = load_controller("7.609+29.365*s^-0.011+0.799*s^1.134")
+    b = load_controller("fopid")
+    w = np.logspace(-1, 2.5, 20)
+    assert np.allclose(a.discrete_freqresp(w), b.discrete_freqresp(w), rtol=1e-12)
+
+
+def test_fopid_discrete_response_matches_the_ideal_in_band():
+    # issue 3: within 0.1 dB and 0.5 deg of C_FO(jw) from 0.1 to 300 rad/s at ts = 1 ms
+    c = load_controller("fopid")
+    w = np.logspace(-1, math.log10(300.0), 1000)
+    w_ref = w.copy()
+    ideal = 7.609 + 29.365 * (1j * w_ref) ** -0.011 + 0.799 * (1j * w_ref) ** 1.134
+    ratio = c.discrete_freqresp(w) / ideal
+    assert np.max(np.abs(20 * np.log10(np.abs(ratio)))) <= 0.1
+    assert np.max(np.abs(np.degrees(np.angle(ratio)))) <= 0.5
+
+
+def test_p_controller_is_a_clamped_gain():
+    c = load_controller("4")
+    c.reset()
+    assert c.update(1.0, 0.75) == pytest.approx(1.0)
+    assert c.update(3.0, 0.0) == 5.0  # clamped to the valve range
+    assert c.update(-3.0, 0.0) == -5.0
+
+
+def test_pid_integral_is_the_trapezoidal_sum():
+    ts = 1e-3
+    c = SumOfPowersController(ControllerParams(type="pid", ki=2.0, ts=ts, **WIDE))
+    u = run(c, np.ones(50))
+    n = np.arange(50)
+    assert np.allclose(u, 2.0 * ts * (n + 0.5), rtol=1e-13)
+
+
+@pytest.mark.parametrize("spec", ["fopid", "pid", "1.5+0.7*s^-0.5+0.02*s^0.6+0.3*s^-1.3"])
+def test_update_equals_scipy_filtering_of_the_same_sections(spec):
+    base = load_controller(spec)
+    c = base.__class__(base.params.replace(u_min=-1e9, u_max=1e9))
+    rng = np.random.default_rng(7)
+    e = np.cumsum(rng.normal(0, 1e-3, 4000))
+    u = run(c, e)
+    ref = c.kp * e
+    for (k, a), op in zip(c._int_terms + c._der_terms, c.operators):
+        d = op.design
+        y = e.copy()
+        for r, cc in zip(d.r, d.c):
+            p = 1.0 - cc
+            q = p - r * cc
+            y = sig.lfilter([1.0, -q], [1.0, -p], y)
+        y = d.gain * y
+        if d.integrator:
+            y = sig.lfilter([d.ts / 2, d.ts / 2], [1.0, -1.0], y)  # trapezoidal integral
+        ref = ref + k * y
+    assert np.max(np.abs(u - ref)) <= 1e-9 * np.max(np.abs(ref))
+
+
+def test_time_domain_matches_discrete_freqresp():
+    # steady-state sine through the real-time filter vs the claimed response
+    c = load_controller("2+0.5*s^0.7", ts=1e-3)
+    c = c.__class__(c.params.replace(**WIDE))
+    w = 150.0
+    n = np.arange(6000)
+    e = np.sin(w * n * 1e-3)
+    u = run(c, e)[-2000:]
+    t = n[-2000:] * 1e-3
+    basis = np.column_stack([np.sin(w * t), np.cos(w * t)])
+    coef = np.linalg.lstsq(basis, u, rcond=None)[0]
+    measured = coef[0] + 1j * coef[1]
+    assert measured == pytest.approx(c.discrete_freqresp(np.array([w]))[0], rel=1e-6)
+
+
+def test_anti_windup_clamps_the_integral():
+    c = load_controller("1+10*s^-1")
+    c = c.__class__(c.params.replace(u_min=-1.0, u_max=1.0))
+    c.reset()
+    for _ in range(2000):  # 2 s at the upper limit
+        assert c.update(2.0, 0.0) == 1.0
+    assert c._i_out == 0.0  # P alone saturates: the integral never advanced
+    # the error reverses: the command follows at once (a wound-up integral, 40 V, would hold it at +1)
+    u = c.update(-0.5, 0.0)
+    assert u == pytest.approx(-0.5 - 10 * 1e-3 * 0.5 * 0.5, abs=1e-12)
+
+
+def test_fractional_integral_is_clamped_too():
+    c = load_controller("7.609+29.365*s^-0.011")
+    c.reset()
+    for _ in range(1000):
+        assert c.update(1.0, 0.0) == 5.0  # saturated all along
+    assert c._i_out == 0.0  # the P part alone saturates: the fractional integral is held
+    free = SumOfPowersController(c.params.replace(**WIDE))
+    u_free = run(free, np.ones(1000))
+    assert u_free[-1] - 7.609 > 25.0  # what it would have wound up to
+    assert c.update(-0.05, 0.0) < 0
+
+
+def test_bumpless_start():
+    c = load_controller("fopid")
+    c.reset(measurement=0.2, output=1.3)
+    assert c.update(0.25, 0.2) == pytest.approx(1.3, abs=1e-12)
+    # then no bump: the mismatch fades with the slowest time constant
+    u = np.array([c.update(0.25, 0.2) for _ in range(200)])
+    assert np.max(np.abs(np.diff(np.r_[1.3, u]))) < 1e-4
+    p = load_controller("pid")
+    p.reset(measurement=0.3, output=-0.4)
+    assert p.update(0.3, 0.3) == pytest.approx(-0.4, abs=1e-12)
+    assert p.update(0.3, 0.3) == pytest.approx(-0.4, abs=1e-12)
+
+
+def test_derivative_on_measurement_has_no_kick():
+    params = ControllerParams(type="fopid", kp=2.0, kd=0.1, mu=1.0, derivative_on="measurement", **WIDE)
+    c = SumOfPowersController(params)
+    c.reset()
+    c.update(0.0, 0.0)
+    assert c.update(1.0, 0.0) == pytest.approx(2.0, abs=1e-12)  # only Kp * step
+    on_error = c.__class__(params.replace(derivative_on="error"))
+    on_error.reset()
+    on_error.update(0.0, 0.0)
+    assert on_error.update(1.0, 0.0) > 10.0  # the derivative kick
+
+
+def test_gl_short_memory_has_bounded_state_and_full_memory_matches_binomial():
+    impl = Implementation(method="grunwald-letnikov", memory=50)
+    params = ControllerParams(type="fopid", kd=1.0, mu=0.5, implementation=impl, **WIDE)
+    c = SumOfPowersController(params)
+    u = run(c, np.ones(200))
+    assert len(c.operators[0].hist) == 50
+    # step response of the GL sum: ts^-a * partial sums of binomial weights
+    w = [1.0]
+    for j in range(1, 51):
+        w.append(w[-1] * (1 - 1.5 / j))
+    expect = (1e-3) ** -0.5 * np.cumsum(w)
+    assert np.allclose(u[:51], expect, rtol=1e-12)
+    # and tends to t^-a / Gamma(1 - a) of the continuous derivative of a step
+    full = c.__class__(params.replace(implementation=Implementation(method="grunwald-letnikov", memory=0)))
+    uf = run(full, np.ones(2000))
+    t = 2000 * 1e-3
+    assert uf[-1] == pytest.approx(t**-0.5 / math.gamma(0.5), rel=2e-3)
+
+
+@pytest.mark.parametrize("method", ["oustaloup", "refined-oustaloup", "fit"])
+def test_every_method_runs_and_is_stable(method):
+    impl = Implementation(method=method, order=7)
+    c = SumOfPowersController(ControllerParams(type="fopid", kp=7.609, ki=29.365, lam=0.011, kd=0.799, mu=1.134, implementation=impl))
+    u = run(c, 0.01 * np.sin(np.arange(3000) * 0.01))
+    assert np.all(np.isfinite(u)) and np.max(np.abs(u)) < 5.0
+    for op in c.operators:
+        assert np.all(np.abs(1.0 - np.array(op.design.c)) < 1.0)  # poles inside the unit circle
+
+
+def test_file_round_trip(tmp_path):
+    c = load_controller("fopid", ts=2e-3)
+    path = tmp_path / "c.toml"
+    save_controller_file(path, c)
+    back = load_controller_file(path)
+    assert back.params == c.params
+    assert load_controller(str(path)).ts == 2e-3
+    w = np.logspace(-1, 2, 10)
+    assert np.allclose(back.discrete_freqresp(w), c.discrete_freqresp(w), rtol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "text, fragment",
+    [
+        ('type = "fopid"\nkp = 1.0\nlam = 2.5\n', "lam"),
+        ('type = "fopid"\nkp = 1.0\nmu = 0.0\n', "mu"),
+        ('type = "fopid"\nkp = 1.0\nts = 0.0\n', "sample time"),
+        ('type = "fopid"\nkp = 1.0\n[implementation]\nw_high = 5000.0\n', "Nyquist"),
+        ('type = "fopid"\nkp = 1.0\n[implementation]\nmethod = "magic"\n', "magic"),
+        ('type = "fopid"\nkp = [1.0\n', "malformed"),
+        ('type = "lqr"\n', "type"),
+        ('type = "fopid"\nkp = "one"\n', "kp"),
+        ('type = "fopid"\nkpp = 1.0\n', "kpp"),
+    ],
+)
+def test_bad_files_are_one_line_bad_input(tmp_path, text, fragment):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(BadInput) as info:
+        load_controller(str(path))
+    assert fragment in str(info.value)
+    assert "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize("spec", ["1/(s+1)", "s^2", "3*s^-2.5", "", "x+1", "nofile.toml"])
+def test_bad_specs(spec):
+    with pytest.raises(BadInput):
+        load_controller(spec)
+
+
+def test_bad_ts_override():
+    with pytest.raises(BadInput):
+        load_controller("fopid", ts=-1e-3)
+    with pytest.raises(BadInput):
+        load_controller("fopid", ts=0.05)  # band top 300 rad/s above Nyquist 62.8 rad/s
+
+
+def test_ideal_tf_is_an_fotf_of_the_terms():
+    c = load_controller("4")
+    assert isinstance(c.ideal_tf(), FOTF)
+    assert c.ideal_tf().freqresp(np.array([1.0]))[0] == 4.0
