@@ -135,7 +135,8 @@ def advance(st, par, u, n, h):
         if stuck != 0.0:
             dwell += h
             breakaway = fs * (1.0 + par[DWG] * dwell / (dwell + par[DWT]))
-            if abs(f_net) > breakaway:
+            into_stop = (x <= 0.0 and f_net < 0.0) or (x >= par[STROKE] and f_net > 0.0)
+            if abs(f_net) > breakaway and not into_stop:
                 stuck = 0.0
                 dwell = 0.0
                 v = h * (f_net - math.copysign(fs, f_net)) / (m + h * visc)
@@ -161,7 +162,8 @@ def advance(st, par, u, n, h):
             x = min(max(x, 0.0), stroke)
             if (x == 0.0 and v < 0.0) or (x == stroke and v > 0.0):
                 v = -par[E] * v
-            if abs(v) < par[VSTOP]:
+            push = -f_net if x == 0.0 else f_net
+            if abs(v) < par[VSTOP] or (push > 0.0 and abs(v) * m <= h * push):
                 v = 0.0
                 if stuck == 0.0:
                     stuck = 1.0

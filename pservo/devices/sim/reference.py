@@ -137,7 +137,9 @@ def substep(st: SimState, p: SimParams, u: float, h: float) -> None:
     if st.stuck:
         st.dwell_s += h
         breakaway = fs * (1.0 + p.dwell_gain * st.dwell_s / (st.dwell_s + p.dwell_time_s))
-        if abs(f_net) > breakaway:
+        # at an end stop, a force into the stop is taken by the stop: no break-away
+        into_stop = (st.x <= 0.0 and f_net < 0.0) or (st.x >= p.stroke_m and f_net > 0.0)
+        if abs(f_net) > breakaway and not into_stop:
             st.stuck = False
             st.dwell_s = 0.0
             st.v = h * (f_net - math.copysign(fs, f_net)) / (m + h * b)
@@ -161,7 +163,9 @@ def substep(st: SimState, p: SimParams, u: float, h: float) -> None:
         st.x = min(max(st.x, 0.0), p.stroke_m)
         if (st.x == 0.0 and st.v < 0.0) or (st.x == p.stroke_m and st.v > 0.0):
             st.v = -p.restitution * st.v
-        if abs(st.v) < p.stop_stick_velocity_m_s:
+        # stick below 1 mm/s, or when the force into the stop cancels the rebound within the sub-step
+        push = -f_net if st.x == 0.0 else f_net
+        if abs(st.v) < p.stop_stick_velocity_m_s or (push > 0.0 and abs(st.v) * m <= h * push):
             st.v = 0.0
             if not st.stuck:
                 st.stuck = True
