@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import math
 import shlex
-import sys
 import time
 
 import click
@@ -55,14 +54,15 @@ class _ProgressView:
         self._last = 0.0
 
     def __enter__(self):
-        self._bar.start()
         return self
 
     def __exit__(self, *exc):
-        self._bar.stop()
+        if self._task is not None:
+            self._bar.stop()
 
     def __call__(self, p) -> None:
-        if self._task is None:
+        if self._task is None:  # started on the first report: bad input prints nothing but its one line
+            self._bar.start()
             self._task = self._bar.add_task(self._title, total=p.duration_s, phase="", t=0.0, left=p.duration_s, err=0.0)
         now = time.monotonic()
         if now - self._last < 0.2 and p.k < p.n:
@@ -125,8 +125,25 @@ def _common(app: AppContext) -> dict:
         runs_dir=app.runs,
         seed=app.seed,
         realtime=app.realtime,
-        command_line=shlex.join(["pservo", *sys.argv[1:]]),
+        command_line=_command_line(),
     )
+
+
+def _command_line() -> str:
+    """The command as parsed (global options, command path, its options), for the run file."""
+    ctx = click.get_current_context()
+    root = ctx.find_root()
+
+    def options(params: dict) -> list[str]:
+        out = []
+        for name, value in params.items():
+            flag = "--" + name.replace("_", "-")
+            if value is None or value is False or (name == "verbose" and not value):
+                continue
+            out += [flag] if value is True else [flag, str(value)]
+        return out
+
+    return shlex.join(["pservo", *options(root.params), *ctx.command_path.split()[1:], *options(ctx.params)])
 
 
 @click.command("warmup")

@@ -1,0 +1,81 @@
+"""A `pservo track` run in a subprocess, paced to the wall clock (--realtime):
+SIGKILL leaves a readable file with the data to within 0.2 s of the kill and
+status `running` (readers say interrupted); SIGINT and SIGTERM abort it
+cleanly with the valve at centre as the last sample."""
+
+import datetime as dt
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import pytest
+
+from pservo.store.runfile import open_run
+
+PSERVO = [sys.executable, "-m", "pservo"]
+
+
+def _start(runs: Path) -> subprocess.Popen:
+    cmd = [*PSERVO, "--runs", str(runs), "--seed", "4", "--realtime", "-q",
+           "track", "--ref", "sine", "--controller", "4", "--duration", "30"]
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+
+
+def _wait_for_file(runs: Path, proc: subprocess.Popen, timeout=30.0) -> Path:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        files = list(runs.glob("*-track.h5"))
+        if files:
+            return files[0]
+        if proc.poll() is not None:
+            pytest.fail(f"pservo ended early: {proc.communicate()}")
+        time.sleep(0.02)
+    proc.kill()
+    pytest.fail("no run file appeared")
+
+
+def _started(h5) -> float:
+    return dt.datetime.fromisoformat(h5.attrs["started"].replace("Z", "+00:00")).timestamp()
+
+
+def test_sigkill_leaves_a_readable_interrupted_file(tmp_path):
+    proc = _start(tmp_path)
+    path = _wait_for_file(tmp_path, proc)
+    time.sleep(2.3)
+    killed_at = time.time()
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=10)
+    assert proc.returncode == -signal.SIGKILL
+    with h5py.File(path, "r") as h5:  # plain h5py
+        assert h5.attrs["status"] == "running"
+        t = h5["signals/t"][:]
+        lengths = {h5["signals"][name].shape[0] for name in h5["signals"]}
+        run_time_at_kill = killed_at - _started(h5)
+    assert lengths == {t.size}
+    # The loop's t = 0 is a few ms after the file's `started`; the data reach to within 0.2 s of the kill.
+    assert run_time_at_kill - 0.2 - 0.05 <= t[-1] <= run_time_at_kill
+    rec = open_run(path)
+    assert rec.interrupted and rec.status_text == "interrupted"
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_signal_aborts_with_valve_centred(tmp_path, sig):
+    proc = _start(tmp_path)
+    path = _wait_for_file(tmp_path, proc)
+    time.sleep(2.0)
+    proc.send_signal(sig)
+    out, err = proc.communicate(timeout=20)
+    assert proc.returncode == 130, err
+    assert out.strip() == str(path)
+    rec = open_run(path)
+    assert rec.status == "aborted" and signal.Signals(sig).name in rec.reason
+    t = rec.signals["t"]
+    # the last sample, one sample after the loop's last, records the centring command
+    assert rec.signals["valve"][-1] == 5.0 and t[-1] - t[-2] == pytest.approx(1e-3)
+    assert rec.events[-1][1] == "stop" and rec.events[-1][0] == t[-1]
+    assert 1.5 < t[-1] < 6.0
