@@ -33,6 +33,7 @@ from pservo.devices.can.config import CanConfig, parse_can_section
 from pservo.devices.can.layout import NMT_STATES, Layout, Received, make_layout
 from pservo.errors import BadInput, DeviceError
 
+_START_RETRY_S = 0.05  # start request repeated this often while the node has not answered
 _DRAIN_MAX = 10_000  # frames taken off the bus per read at most (a flood cannot hang the loop)
 
 
@@ -95,17 +96,20 @@ class CanDevice(Device):
     # opening and closing ------------------------------------------------------
     def _connect(self) -> None:
         """Ask the node to start and wait for its first sensor frame (tick 0)."""
-        if self.layout.has_start:
-            self._send(self.layout.start_frame())
         deadline = time.monotonic() + self.config.open_timeout_s
+        next_start = time.monotonic()
         while not self._have:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
+            now = time.monotonic()
+            if self.layout.has_start and now >= next_start:  # again until answered: a frame may be lost
+                self._send(self.layout.start_frame())
+                next_start = now + _START_RETRY_S
+            remaining = min(deadline, next_start) - now if self.layout.has_start else deadline - now
+            if now >= deadline:
                 raise DeviceError(
                     f"no sensor frame from the CAN node on {self.config.interface} {self.config.channel!r} "
                     f"within {self.config.open_timeout_s:g} s (is the rig or `pservo emulate` running?)"
                 )
-            self._take(self._recv(remaining))
+            self._take(self._recv(max(0.0, remaining)))
             self._check_bus()
         self._fresh_tick = 0
 
