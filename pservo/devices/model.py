@@ -34,6 +34,19 @@ from pservo.fractional import FOTF
 _FIRST_CHUNK = 1024  # samples of the step response computed at the first advance
 
 
+def _history_dot(du: np.ndarray, g_rev: np.ndarray, n: int) -> float:
+    """sum_{k<n} du[k] g[n-k], with g_rev = g reversed (g[n-k] = g_rev[last-n+k]).
+
+    In blocks of 4096: numpy's dot hands longer vectors to multithreaded BLAS,
+    which on a loaded machine costs 20-100 times more than it saves."""
+    last = g_rev.size - 1
+    total = 0.0
+    for k0 in range(0, n, 4096):
+        k1 = min(n, k0 + 4096)
+        total += float(np.dot(du[k0:k1], g_rev[last - n + k0 : last - n + k1]))
+    return total
+
+
 def model_options(section: dict, where: str = "[model]") -> dict:
     """Device options from a rig file's [model] section: ``initial_position_m``
     (m), ``quantisation_m`` (m; 0 or absent: none), ``noise_m`` (m, standard
@@ -55,34 +68,38 @@ def model_options(section: dict, where: str = "[model]") -> dict:
 class _RationalStep:
     """Samples g(j ts) of a rational model's step response, j = 0, 1, 2, ...,
     by the exact ZOH recursion x_{j+1} = Ad x_j + Bd, g_j = C x_j + D
-    (the step starts just after t = 0, so g_0 = 0)."""
+    (controllable canonical realisation; the step starts just after t = 0, so
+    g_0 = 0)."""
 
     def __init__(self, tf: FOTF, ts: float):
         import scipy.linalg
-        import scipy.signal
 
         num, den = tf.num_den_polys()
-        a, b, c, d = scipy.signal.tf2ss(num, den)
-        n = a.shape[0]
+        den = np.trim_zeros(np.asarray(den, dtype=float), "f")
+        num = np.trim_zeros(np.asarray(num, dtype=float), "f")
+        num, den = num / den[0], den / den[0]
+        n = den.size - 1
+        b = np.concatenate([np.zeros(n + 1 - num.size), num])  # b0 s^n + ... + bn
+        self._d = float(b[0])
+        self._c = (b[1:] - b[0] * den[1:])[::-1].copy()  # coefficients of s^0 .. s^(n-1)
+        # companion form: x_i' = x_{i+1}, x_n' = -a_n x_1 - ... - a_1 x_n + u
+        aug = np.zeros((n + 1, n + 1))
+        aug[: n - 1, 1:n] = np.eye(n - 1) if n > 1 else aug[: n - 1, 1:n]
         if n:
-            aug = np.zeros((n + 1, n + 1))
-            aug[:n, :n], aug[:n, n:] = a, b
-            e = scipy.linalg.expm(aug * ts)
-            self._ad, self._bd = e[:n, :n], e[:n, n]
-        else:
-            self._ad, self._bd = np.zeros((0, 0)), np.zeros(0)
-        self._c, self._d = c.reshape(-1), float(np.squeeze(d)) if np.size(d) else 0.0
+            aug[n - 1, :n] = -den[1:][::-1]
+            aug[n - 1, n] = 1.0
+        e = scipy.linalg.expm(aug * ts)
+        self._ad, self._bd = e[:n, :n], e[:n, n]
         self._x = np.zeros(n)
         self._next = 0
 
     def samples(self, j0: int, j1: int) -> np.ndarray:
         assert j0 == self._next
         out = np.empty(j1 - j0)
-        x = self._x
+        x, ad, bd, c, d = self._x, self._ad, self._bd, self._c, self._d
         for i in range(j1 - j0):
-            j = j0 + i
-            out[i] = 0.0 if j == 0 else float(self._c @ x) + self._d
-            x = self._ad @ x + self._bd
+            out[i] = 0.0 if j0 + i == 0 else float(c @ x) + d
+            x = ad @ x + bd
         self._x, self._next = x, j1
         return out
 
@@ -202,8 +219,7 @@ class ModelDevice(Device):
             self._g = np.concatenate([self._g, self._source.samples(self._g.size, size)])
             self._g_rev = self._g[::-1].copy()
         # y_n = y0 + sum_{k<n} du_k g[n-k]; g[n-k] = g_rev[last - n + k]
-        last = self._g_rev.size - 1
-        self._y = self.initial_position_m + float(np.dot(self._du[:n], self._g_rev[last - n : last]))
+        self._y = self.initial_position_m + _history_dot(self._du, self._g_rev, n)
         self._n = n
         self._sample = self._measure()
         if self._pacer is not None:

@@ -64,7 +64,7 @@ class SimDevice(Device):
         self._valve_v = self.valve.centre_v
         self._write(self.valve.centre_v)
         self._rng = np.random.default_rng(self.seed)
-        self._noise = np.empty(0)
+        self._noise: list[float] = []
         self._noise_i = 0
         self._pacer = WallClockPacer() if realtime else None
         self._quantum = self.params.sensor_quantum_m
@@ -117,8 +117,9 @@ class SimDevice(Device):
     def _sense(self) -> None:
         """One sensor reading: y = q round((x + n) / q), n from the seeded Generator."""
         i = self._noise_i
-        if i >= self._noise.size:
-            self._noise = self._rng.standard_normal(_NOISE_BLOCK) * self.params.sensor_noise_m
+        if i >= len(self._noise):
+            # a list of Python floats: numpy scalars make the arithmetic and round() below slow
+            self._noise = (self._rng.standard_normal(_NOISE_BLOCK) * self.params.sensor_noise_m).tolist()
             i = 0
         self._noise_i = i + 1
         y = self._x + self._noise[i]
