@@ -42,10 +42,10 @@ def open_bus(config: CanConfig) -> can.BusABC:
     kwargs = config.bus_kwargs()
     try:
         return can.Bus(**kwargs)
-    except (NotImplementedError, can.CanInterfaceNotImplementedError) as exc:
-        if "msgpack" in str(exc):
-            raise DeviceError(f"CAN interface {config.interface!r} needs the msgpack package") from None
-        raise BadInput(f"{config.where} [can]: python-can has no interface {config.interface!r}") from None
+    except NotImplementedError as exc:  # can.CanInterfaceNotImplementedError is one
+        if "unknown interface" in str(exc).lower():
+            raise BadInput(f"{config.where} [can]: python-can has no interface {config.interface!r}") from None
+        raise DeviceError(f"CAN interface {config.interface!r} is not usable here: {exc}") from None
     except ImportError as exc:
         raise DeviceError(f"CAN interface {config.interface!r} cannot be loaded: {exc}") from None
     except (can.CanError, OSError, ValueError, TypeError) as exc:
