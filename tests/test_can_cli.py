@@ -1,0 +1,127 @@
+"""``pservo check`` and ``pservo emulate`` from the command line: check on sim,
+model and can (the emulator in a separate process over udp_multicast), exit
+statuses and one-line errors, emulate stopping cleanly on SIGTERM and --duration."""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import re
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+from click.testing import CliRunner
+
+from pservo.cli.main import cli
+from pservo.paths import calibration, calibrations_dir
+
+
+def invoke(*args):
+    return CliRunner().invoke(cli, list(args), catch_exceptions=False)
+
+
+def udp_rig(tmp_path, layout: str = "dbc", **can) -> str:
+    """A copy of the shipped CAN rig on a private multicast group and port."""
+    text = calibration(f"laski/rig-can-{layout}.toml").read_text()
+    rng = random.Random(os.getpid() * 1000 + time.time_ns() % 1000)
+    group = f"239.{rng.randrange(1, 255)}.{rng.randrange(1, 255)}.{rng.randrange(1, 255)}"
+    text = text.replace('channel = "239.74.163.2"', f'channel = "{group}"\nbus_options = {{ port = {rng.randrange(40000, 50000)} }}')
+    text = text.replace('"../can/', f'"{calibrations_dir().joinpath("can").as_posix()}/')
+    for key, value in can.items():  # keys of the shipped [can] section, given new values
+        text, n = re.subn(rf"^{key} = .*$", f"{key} = {json.dumps(value)}", text, count=1, flags=re.M)
+        assert n == 1, key
+    path = tmp_path / f"rig-{layout}.toml"
+    path.write_text(text)
+    return str(path)
+
+
+def pservo(*args, **kwargs) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "pservo", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kwargs)
+
+
+@pytest.fixture
+def emulator(tmp_path, request):
+    """`pservo emulate` in its own process; stopped with SIGTERM and reaped."""
+    layout = getattr(request, "param", "dbc")
+    rig = udp_rig(tmp_path, layout)
+    proc = pservo("--seed", "2", "emulate", "--rig", rig)
+    try:
+        line = proc.stdout.readline()  # printed once it serves
+        assert line.startswith("emulating"), (line, proc.stderr.read() if proc.poll() is not None else "")
+        yield proc, rig
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(5)
+        proc.stdout.close()
+        proc.stderr.close()
+
+
+def test_check_on_sim_moves_nothing():
+    result = invoke("--seed", "1", "check", "--duration", "0.2", "--format", "json")
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.stdout)
+    lo, mean, hi = report["position_m"]
+    assert mean == pytest.approx(0.3, abs=1e-4)  # rig-sim.toml: initial_position_m = 0.3
+    assert hi - lo < 1e-4  # noise and quantisation only: nothing moved
+    assert report["valve_v"] == 5.0
+    assert report["samples"] == 21
+
+
+def test_check_on_a_model_prints_a_table():
+    result = invoke("--device", "model:2.325/(s*(0.000725*s^2+0.02704*s+1))", "check", "--duration", "0.1")
+    assert result.exit_code == 0, result.output
+    assert "position (mean)" in result.stdout and "300.000" in result.stdout
+
+
+@pytest.mark.parametrize("emulator", ["dbc", "canopen"], indirect=True)
+def test_check_over_can_against_a_separate_emulator_process(emulator):
+    proc, rig = emulator
+    result = invoke("--device", "can", "--rig", rig, "check", "--duration", "0.3", "--format", "json")
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.stdout)
+    assert report["position_m"][1] == pytest.approx(0.3, abs=1e-4)
+    assert 1.0e5 < report["p1_pa"] < 7.4e5  # absolute, between atmosphere and supply
+    assert 500 < report["rate_hz"] < 1500  # one sensor frame per 1 ms sample
+    assert report["age_max_s"] < 0.05
+    assert report["link"]["node_state"] == "operational"
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(10) == 0
+    assert "valve centred" in proc.stderr.read()
+
+
+def test_check_without_a_node_exits_1_with_one_line(tmp_path):
+    rig = udp_rig(tmp_path, "dbc", open_timeout_s=0.2)
+    result = CliRunner().invoke(cli, ["--device", "can", "--rig", rig, "check"])
+    assert result.exit_code == 1
+    lines = [line for line in result.stderr.splitlines() if line.startswith("pservo: error")]
+    assert len(lines) == 1 and "no sensor frame" in lines[0]
+
+
+def test_bad_rig_exits_2(tmp_path):
+    rig = tmp_path / "rig.toml"
+    rig.write_text('[device]\nkind = "can"\n[can]\ninterface = "virtual"\nchannel = "x"\nlayout = "morse"\n')
+    for args in (["--device", "can", "--rig", str(rig), "check"], ["emulate", "--rig", str(rig)]):
+        result = CliRunner().invoke(cli, args)
+        assert result.exit_code == 2
+        assert "layout must be one of dbc, canopen" in result.stderr
+
+
+def test_emulate_duration_exits_0(tmp_path):
+    proc = pservo("emulate", "--rig", udp_rig(tmp_path), "--duration", "0.3", "--drop", "0.5")
+    try:
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+    assert proc.returncode == 0, err
+    assert out.startswith("emulating") and "dropped" in err
