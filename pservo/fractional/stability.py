@@ -1,0 +1,277 @@
+"""Poles and stability of fractional-order (FO) transfer functions.
+
+The poles of H(s) = N(s)/D(s), D(s) = sum_k a_k s^alpha_k (real alpha_k), are
+the zeros of D on the *principal Riemann sheet* |arg s| < pi, the sheet on
+which s^a is the principal power and on which the Laplace transform of the
+time response lives.  H is BIBO stable iff D has no zero with |arg s| <= pi/2
+(Bonnet & Partington, Int. J. Control 73 (2000) 1249-1258); for commensurate
+orders alpha_k = n_k q this is Matignon's theorem (CESA 1996): with
+lambda = s^q, stable iff every root of P(lambda) = sum a_k lambda^n_k has
+|arg lambda| > q pi/2.
+
+Methods (all on w = log s, so that the principal sheet is the strip
+|Im w| < pi and D(e^w) = sum_k a_k exp(alpha_k w) is entire, no branch cut):
+
+* :func:`zero_bounds`: every zero lies in r_lo < |s| < r_hi, where the lowest
+  (highest) term dominates the others below r_lo (above r_hi); found by
+  bisection on log r (Cauchy-type bound).
+* :func:`count_zeros`: the argument principle on the boundary of the w-rectangle
+  [log r_lo, log r_hi] x [-phi, phi], sampled until every phase increment is
+  below 0.5 rad (so the winding number is exact); phi = pi counts the poles on
+  the sheet, phi = pi/2 the unstable ones.  Independent of any root finder.
+* :func:`poles`: integer orders: eigenvalues of the companion matrix
+  (``numpy.roots``). Other orders: Newton's method in w from a grid of seeds
+  over the rectangle (vectorised), polished to machine precision, de-duplicated,
+  and checked against the argument-principle count (denser seeds if short).
+  Accuracy: relative residual |D(p)| / sum |a_k p^alpha_k| <= 1e-13 for simple
+  zeros.
+* :func:`matignon`: the commensurate test, with q found as the largest 1/m,
+  m <= 1000, of which every exponent is an integer multiple (to 1e-9).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from fractions import Fraction
+
+import numpy as np
+
+from pservo.errors import RunFailed
+from pservo.fractional.fotf import FOTF, Terms
+
+#: Largest commensurate degree handed to a polynomial root finder.
+MAX_COMMENSURATE_DEGREE = 200
+
+
+def _shifted(terms: Terms) -> tuple[np.ndarray, np.ndarray, float]:
+    """(coefficients, exponents - lowest, lowest): sum a_k s^alpha_k = s^lowest * sum a_k s^(alpha_k - lowest)."""
+    a = np.array([c for c, _ in terms], dtype=float)
+    alpha = np.array([e for _, e in terms], dtype=float)
+    low = float(alpha.min())
+    return a, alpha - low, low
+
+
+def zero_bounds(terms: Terms) -> tuple[float, float]:
+    """(r_lo, r_hi): every zero s != 0 of sum a_k s^alpha_k has r_lo < |s| < r_hi.
+
+    Below r_lo the lowest-order term exceeds the sum of the moduli of the
+    others, above r_hi the highest-order term does (bisection on log r, 200
+    halvings: r to 1e-12 relative)."""
+    a, alpha, _ = _shifted(terms)
+    if len(a) < 2:
+        return 1.0, 1.0  # a single term has no zero off the origin
+    order = np.argsort(alpha)
+    a, alpha = np.abs(a[order]), alpha[order]
+
+    def low_dominates(logr: float) -> bool:
+        return a[0] > np.sum(a[1:] * np.exp(alpha[1:] * logr))
+
+    def high_dominates(logr: float) -> bool:
+        return a[-1] > np.sum(a[:-1] * np.exp((alpha[:-1] - alpha[-1]) * logr))
+
+    def boundary(pred, direction: float) -> float:
+        """log r where the monotone ``pred`` flips: true on the ``direction`` side."""
+        x_false = x_true = 0.0
+        if pred(0.0):
+            while pred(x_false):
+                x_false -= direction
+        else:
+            while not pred(x_true):
+                x_true += direction
+        for _ in range(200):
+            mid = 0.5 * (x_true + x_false)
+            if pred(mid):
+                x_true = mid
+            else:
+                x_false = mid
+        return x_true
+
+    lo = boundary(low_dominates, -1.0)
+    hi = boundary(high_dominates, +1.0)
+    return math.exp(lo), math.exp(hi)
+
+
+def _g(a: np.ndarray, alpha: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """g(w) = sum a_k e^(alpha_k w), g'(w) and the scale sum |a_k e^(alpha_k w)|."""
+    e = np.exp(np.multiply.outer(w, alpha))
+    return e @ a, e @ (a * alpha), np.abs(e) @ np.abs(a)
+
+
+def count_zeros(terms: Terms, phi: float = math.pi) -> int:
+    """Number of zeros of sum a_k s^alpha_k with 0 < |s| and |arg s| < phi (phi <= pi),
+    counted with multiplicity, by the argument principle (see the module docstring).
+
+    A zero on the boundary |arg s| = phi makes the count ambiguous; it raises
+    :class:`RunFailed`."""
+    a, alpha, _ = _shifted(terms)
+    if len(a) < 2:
+        return 0
+    r_lo, r_hi = zero_bounds(terms)
+    u0, u1 = math.log(r_lo) - 0.5, math.log(r_hi) + 0.5
+    corners = np.array([u0 - 1j * phi, u1 - 1j * phi, u1 + 1j * phi, u0 + 1j * phi, u0 - 1j * phi])
+    n = 512
+    while True:
+        path = np.concatenate(
+            [np.linspace(corners[i], corners[i + 1], n, endpoint=False) for i in range(4)] + [corners[-1:]]
+        )
+        g, _, scale = _g(a, alpha, path)
+        if np.any(np.abs(g) <= 1e-13 * scale):
+            raise RunFailed(f"a pole lies on the boundary |arg s| = {phi:g} of the counting region")
+        steps = np.angle(g[1:] / g[:-1])
+        if np.max(np.abs(steps)) < 0.5:
+            return int(round(np.sum(steps) / (2 * math.pi)))
+        if n > 2**22:
+            raise RunFailed("argument principle did not resolve the phase of the characteristic function")
+        n *= 4
+
+
+def _newton_w(a, alpha, w, iterations=80):
+    for _ in range(iterations):
+        g, dg, _ = _g(a, alpha, w)
+        with np.errstate(all="ignore"):
+            step = g / dg
+        step = np.where(np.isfinite(step), step, 0.0)
+        # damp huge jumps that would leave the region of interest
+        big = np.abs(step) > 2.0
+        step[big] = step[big] / np.abs(step[big]) * 2.0
+        w = w - step
+        w = np.where(np.isfinite(w), w, 0.0)
+    return w
+
+
+def _fo_zeros(terms: Terms) -> np.ndarray:
+    a, alpha, _ = _shifted(terms)
+    if len(a) < 2:
+        return np.zeros(0, dtype=complex)
+    expected = count_zeros(terms)
+    if expected == 0:
+        return np.zeros(0, dtype=complex)
+    r_lo, r_hi = zero_bounds(terms)
+    u0, u1 = math.log(r_lo), math.log(r_hi)
+    for density in (4, 12, 36):
+        nu = max(8, int((u1 - u0) * density))
+        nv = max(12, 3 * density)
+        uu, vv = np.meshgrid(np.linspace(u0, u1, nu), np.linspace(-math.pi, math.pi, nv)[1:-1])
+        w = _newton_w(a, alpha, (uu + 1j * vv).ravel())
+        g, _, scale = _g(a, alpha, w)
+        good = (np.abs(g) <= 1e-10 * scale) & (np.abs(w.imag) < math.pi)
+        found: list[complex] = []
+        for z in w[good]:
+            if all(abs(z - f) > 1e-7 * max(1.0, abs(f)) for f in found):
+                found.append(complex(z))
+        if len(found) >= expected:
+            break
+    if len(found) != expected:
+        raise RunFailed(
+            f"located {len(found)} of the {expected} poles on the principal sheet "
+            "(repeated or clustered poles?)"
+        )
+    return np.exp(np.array(found))
+
+
+@dataclass(frozen=True)
+class Poles:
+    """Zeros of a denominator on the principal sheet (0 < |s|, |arg s| < pi),
+    plus the order ``origin_order`` of the branch point or pole at s = 0."""
+
+    values: np.ndarray
+    origin_order: float
+
+
+def denominator_poles(den: Terms) -> Poles:
+    """Zeros of D(s) = sum a_k s^alpha_k on the principal sheet (module docstring)."""
+    a, alpha, low = _shifted(den)
+    if np.all(np.abs(alpha - np.round(alpha)) < 1e-12):
+        coeffs = np.zeros(int(round(alpha.max())) + 1)
+        for c, e in zip(a, alpha):
+            coeffs[-1 - int(round(e))] += c
+        values = np.roots(coeffs)
+    else:
+        values = _fo_zeros(den)
+    return Poles(np.asarray(values, dtype=complex), low)
+
+
+def poles(tf: FOTF) -> np.ndarray:
+    """The poles of ``tf`` off the origin: zeros of its denominator on the principal
+    sheet, common factors with the numerator not cancelled. A pole or branch
+    point at s = 0 (a denominator without a constant term) is not listed; see
+    :func:`is_stable`."""
+    return denominator_poles(tf.without_negative_powers().den).values
+
+
+def characteristic_terms(tf: FOTF) -> Terms:
+    """Denominator of ``tf`` with every exponent >= 0."""
+    return tf.without_negative_powers().den
+
+
+def unstable_pole_count(tf: FOTF) -> int:
+    """Zeros of the denominator with |arg s| < pi/2 (argument principle, exact count)."""
+    return count_zeros(characteristic_terms(tf), math.pi / 2)
+
+
+def is_stable(tf: FOTF) -> bool:
+    """BIBO stability: no pole with Re s >= 0 on the principal sheet, no pole or
+    branch point at s = 0 (e.g. an integrator 1/s or 1/s^0.5).
+
+    Poles are located (:func:`poles`) and the verdict is cross-checked with the
+    argument-principle count of the right half-plane; a pole on the imaginary
+    axis counts as unstable."""
+    den = characteristic_terms(tf)
+    _, alpha, _ = _shifted(den)
+    p = denominator_poles(den)
+    constant_term = any(abs(e) < 1e-12 for _, e in den)
+    if not constant_term:
+        return False
+    in_rhp = np.sum(np.abs(np.angle(p.values)) <= math.pi / 2 + 1e-12)
+    if not np.all(np.abs(alpha - np.round(alpha)) < 1e-12):
+        if np.any(np.abs(np.abs(np.angle(p.values)) - math.pi / 2) < 1e-9):
+            return False
+        counted = count_zeros(den, math.pi / 2)
+        if counted != in_rhp:
+            raise RunFailed(f"stability: {in_rhp} poles located in Re s >= 0 but {counted} counted")
+    return bool(in_rhp == 0)
+
+
+def commensurate_order(exponents, max_denominator: int = 1000) -> float | None:
+    """The largest q = 1/m (m <= ``max_denominator``) such that every exponent is
+    an integer multiple of q to within 1e-9; None if there is none."""
+    for m in range(1, max_denominator + 1):
+        if all(abs(e * m - round(e * m)) < 1e-9 * max(1.0, abs(e * m)) for e in exponents):
+            # refine: exponents may share a larger common factor k/m
+            ints = [int(round(e * m)) for e in exponents]
+            g = 0
+            for i in ints:
+                g = math.gcd(g, abs(i))
+            q = Fraction(max(g, 1), m)
+            return float(q)
+    return None
+
+
+def matignon(tf: FOTF) -> bool:
+    """Matignon's stability test for commensurate orders (module docstring).
+
+    The characteristic function is written as P(lambda), lambda = s^q with
+    0 < q <= 1 (q reduced below 1 by an integer factor if needed); stable iff
+    every root has |arg lambda| > q pi / 2 and P(0) != 0.  Raises
+    :class:`~pservo.errors.BadInput` if the orders are not commensurate with a
+    degree <= ``MAX_COMMENSURATE_DEGREE``."""
+    from pservo.errors import BadInput
+
+    den = characteristic_terms(tf)
+    a, alpha, _ = _shifted(den)
+    q = commensurate_order(alpha)
+    if q is None:
+        raise BadInput(f"orders of {tf} are not commensurate (with q = 1/m, m <= 1000)")
+    if q > 1:
+        q = q / math.ceil(q)
+    degree = int(round(alpha.max() / q))
+    if degree > MAX_COMMENSURATE_DEGREE:
+        raise BadInput(f"commensurate degree {degree} of {tf} is too high for Matignon's test")
+    coeffs = np.zeros(degree + 1)
+    for c, e in zip(a, alpha):
+        coeffs[degree - int(round(e / q))] += c
+    if coeffs[-1] == 0:
+        return False
+    lam = np.roots(coeffs)
+    return bool(np.all(np.abs(np.angle(lam)) > q * math.pi / 2))

@@ -1,0 +1,220 @@
+"""Time responses of linear fractional-order systems by numerical Laplace inversion.
+
+Method
+------
+The response y(t) = L^-1{F}(t), F(s) = H(s) (impulse), H(s)/s (step) or
+H(s)/s^2 (ramp), is the Bromwich integral deformed onto the optimised
+Talbot-type contour of Weideman & Trefethen (Trefethen, Weideman & Schmelzer,
+"Talbot quadratures and rational approximations", BIT 46 (2006) 653-670):
+
+    s(theta) = (N/t) (-0.6122 + 0.5017 theta cot(0.6407 theta) + 0.2645 i theta),
+    theta in (-pi, pi),  midpoint rule with N nodes,
+
+whose error decays like 3.89^-N when F is analytic off the negative real axis;
+with N = 32 the discretisation error is far below the rounding floor, about
+1e-14 relative to the size of the response.  By conjugate symmetry only the
+N/2 nodes with theta > 0 are evaluated.  Because s = (N/t) zeta_k, every power
+s^a is (N/t)^a zeta_k^a: an outer product of two vectors, so a response over
+14 000 instants costs a few milliseconds.
+
+Why this contour and not a plain fixed-Talbot or hyperbola: it has the best
+convergence rate of the three (W-T 2006) and it stays on the principal sheet
+(|arg s| < 2.6 rad) where s^a is the principal power. Its weakness, shared by
+all contours scaled like N/t, is that poles off the negative real axis (the
+lightly damped poles of a closed loop, the poles of 1/(s^a+1) with 1 < a < 2 at
+arg s = +-pi/a, any unstable pole) can lie outside it at large t.  They are
+therefore located on the principal sheet (:mod:`pservo.fractional.stability`:
+Newton in log s, checked by the argument principle), and their principal
+parts r_p/(s - p) are subtracted from F before the inversion and added back
+exactly as r_p e^(p t), r_p = N(p) / (p^k D'(p)).  What is left is analytic off
+the negative real axis, the case the contour is optimal for.  Repeated poles
+off the negative real axis are not supported (:class:`RunFailed`).  t = 0 is
+the initial-value theorem, y(0+) = lim s F(s), s -> +inf.
+
+Measured accuracy (tests/test_timeresp.py, bench/fo_accuracy.py), uniform grid
+on [0, 5] s, dt = 1e-3, against independent mpmath references:
+step of 1/(s^a+1), a in {0.3, 0.5, 0.8, 1.2, 1.5, 1.8}: max abs error
+<= 2e-13; the paper's loop H_FO C_FO / (1 + H_FO C_FO) on [0, 1.4] s:
+<= 1e-12.  ZOH responses are exact sums of delayed steps, evaluated by FFT
+convolution (adds ~1e-15 * sum|u| * max|step| of rounding).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.signal import fftconvolve
+
+from pservo.errors import BadInput, RunFailed
+from pservo.fractional.fotf import FOTF, Terms
+from pservo.fractional.stability import denominator_poles
+
+#: Number of contour nodes (the midpoint rule uses N/2 of them by symmetry).
+TALBOT_NODES = 32
+#: Instants inverted per block (bounds the memory of the node grid).
+_BLOCK = 8192
+
+_KINDS = {"impulse": 0, "step": 1, "ramp": 2}
+
+
+def _contour(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Nodes zeta_k (theta_k > 0) and weights c_k = exp(N zeta_k) zeta'(theta_k)."""
+    theta = -math.pi + (np.arange(n // 2, n) + 0.5) * 2 * math.pi / n
+    a, b, c, d = 0.6122, 0.5017, 0.6407, 0.2645
+    zeta = -a + b * theta / np.tan(c * theta) + 1j * d * theta
+    dzeta = b / np.tan(c * theta) - b * c * theta / np.sin(c * theta) ** 2 + 1j * d
+    return zeta, np.exp(n * zeta) * dzeta
+
+
+def _powers_sum(terms: Terms, scale: np.ndarray, zeta: np.ndarray) -> np.ndarray:
+    """sum_k c_k (scale zeta)^e_k on the grid scale[:, None] * zeta[None, :] (principal branch)."""
+    out = np.zeros((len(scale), len(zeta)), dtype=complex)
+    for coef, expo in terms:
+        out += np.multiply.outer(coef * scale**expo, zeta**expo)
+    return out
+
+
+def _eval_terms(terms: Terms, s: np.ndarray) -> np.ndarray:
+    out = np.zeros(np.shape(s), dtype=complex)
+    for coef, expo in terms:
+        out = out + coef * np.power(s, expo)
+    return out
+
+
+def _derivative_terms(terms: Terms) -> Terms:
+    return tuple((c * e, e - 1.0) for c, e in terms if e != 0.0)
+
+
+class _Inverter:
+    """Everything about F(s) = H(s)/s^k that does not depend on t."""
+
+    def __init__(self, tf: FOTF, k: int, kind: str):
+        if not isinstance(tf, FOTF):
+            raise BadInput(f"{kind} response needs an FOTF, not {type(tf).__name__}")
+        h = tf.without_negative_powers()
+        self.num, self.den, self.k = h.num, h.den, k
+        # F(s) ~ (b/a) s^(growth) as s -> inf
+        self.growth = -math.inf if not h.num else h.num[0][1] - h.den[0][1] - k
+        if self.growth >= 0:
+            raise BadInput(
+                f"the {kind} response of {tf} contains a Dirac impulse at t = 0 "
+                f"(relative degree {tf.relative_degree:g} is too low)"
+            )
+        self.y0 = self._initial_value(h)
+        found = denominator_poles(self.den)
+        p = found.values
+        integer = all(float(e).is_integer() for _, e in self.den)
+        if integer:
+            # Real negative poles of a rational F are what the contour is built for.
+            p = p[~((np.abs(p.imag) <= 1e-12 * np.abs(p)) & (p.real < 0))]
+        p = p[p != 0]
+        if len(p) > 1:
+            gaps = np.abs(p[:, None] - p[None, :])
+            np.fill_diagonal(gaps, np.inf)
+            if np.min(gaps) <= 1e-6 * np.max(np.abs(p)):
+                raise RunFailed(f"time response of {tf}: repeated poles off the negative real axis are not supported")
+        dden = _derivative_terms(self.den)
+        self.poles = p
+        self.residues = _eval_terms(self.num, p) / (p**k * _eval_terms(dden, p)) if len(p) else p
+        self.zeta, self.weights = _contour(TALBOT_NODES)
+
+    def _initial_value(self, h: FOTF) -> float:
+        if not h.num or self.growth < -1:
+            return 0.0
+        ratio = h.num[0][0] / h.den[0][0]
+        if self.growth == -1:
+            return ratio
+        return math.copysign(math.inf, ratio)
+
+    def __call__(self, t: np.ndarray) -> np.ndarray:
+        y = np.zeros(t.shape)
+        positive = t > 0
+        y[t == 0] = self.y0
+        tp = t[positive]
+        out = np.empty(tp.shape)
+        n = TALBOT_NODES
+        for start in range(0, len(tp), _BLOCK):
+            tb = tp[start : start + _BLOCK]
+            scale = n / tb
+            f = _powers_sum(self.num, scale, self.zeta) / _powers_sum(self.den, scale, self.zeta)
+            if self.k:
+                f /= np.multiply.outer(scale, self.zeta) ** self.k
+            for p, r in zip(self.poles, self.residues):
+                f -= r / (np.multiply.outer(scale, self.zeta) - p)
+            out[start : start + _BLOCK] = (2.0 / tb) * np.imag(f @ self.weights)
+        if len(self.poles):
+            out += np.real(np.exp(np.multiply.outer(tp, self.poles)) @ self.residues)
+        y[positive] = out
+        return y
+
+
+def _times(t) -> np.ndarray:
+    t = np.asarray(t, dtype=float)
+    if t.ndim > 1:
+        raise BadInput("times must be a scalar or a 1-D array (s)")
+    if not np.all(np.isfinite(t)):
+        raise BadInput("times must be finite (s)")
+    return t
+
+
+def response(tf: FOTF, t, kind: str = "step") -> np.ndarray:
+    """Response of ``tf`` at times ``t`` (s) to a unit ``kind`` input:
+    ``"impulse"`` (delta), ``"step"`` (1 for t >= 0) or ``"ramp"`` (t for t >= 0).
+
+    Zero initial conditions; y(t < 0) = 0; y(0) by the initial-value theorem
+    (``inf`` where the response is singular at 0+, e.g. the impulse response
+    of 1/(s^0.5+1)).  Method and accuracy: module docstring.  Raises
+    :class:`BadInput` for an unknown kind or a response with a Dirac impulse
+    at t = 0 (relative degree too low)."""
+    if kind not in _KINDS:
+        raise BadInput(f"unknown input {kind!r} (expected one of: {', '.join(_KINDS)})")
+    t = _times(t)
+    y = _Inverter(tf, _KINDS[kind], kind)(np.atleast_1d(t))
+    return y if t.ndim else y.reshape(())
+
+
+def step_response(tf: FOTF, t) -> np.ndarray:
+    """Unit-step response at times ``t`` (s); see :func:`response`."""
+    return response(tf, t, "step")
+
+
+def impulse_response(tf: FOTF, t) -> np.ndarray:
+    """Unit-impulse response at times ``t`` (s); see :func:`response`."""
+    return response(tf, t, "impulse")
+
+
+def ramp_response(tf: FOTF, t) -> np.ndarray:
+    """Unit-ramp (slope 1 per s) response at times ``t`` (s); see :func:`response`."""
+    return response(tf, t, "ramp")
+
+
+def zoh_pulse_response(tf: FOTF, n: int, dt: float) -> np.ndarray:
+    """g[m] = S(m dt) - S((m-1) dt), g[0] = S(0), S the step response, m = 0..n-1:
+    the output at t = m dt to a unit input held on [0, dt)."""
+    if not (isinstance(n, (int, np.integer)) and n >= 0):
+        raise BadInput(f"number of samples must be a non-negative integer, not {n!r}")
+    if not (math.isfinite(dt) and dt > 0):
+        raise BadInput(f"sample time dt must be > 0 (s), not {dt!r}")
+    if isinstance(tf, FOTF) and tf.relative_degree < 0:
+        raise BadInput(f"the ZOH response of {tf} is not defined: it is improper (relative degree {tf.relative_degree:g})")
+    s = step_response(tf, dt * np.arange(n))
+    return np.diff(s, prepend=0.0)
+
+
+def zoh_response(tf: FOTF, u, dt: float) -> np.ndarray:
+    """Output at t = k dt, k = 0..len(u)-1, to the input u[k] held on [k dt, (k+1) dt).
+
+    Exact as a sum of delayed steps: y[k] = sum_j u[j] g[k-j] with the pulse
+    response g of :func:`zoh_pulse_response` (the step response from the
+    Laplace inversion above), summed by FFT convolution (scipy.signal.fftconvolve).
+    ``tf`` must be proper; y[k] includes u[k] times H(inf) (direct feedthrough)."""
+    u = np.asarray(u, dtype=float)
+    if u.ndim != 1:
+        raise BadInput("ZOH input must be a 1-D array of samples")
+    if not np.all(np.isfinite(u)):
+        raise BadInput("ZOH input samples must be finite")
+    if len(u) == 0:
+        return np.zeros(0)
+    g = zoh_pulse_response(tf, len(u), float(dt))
+    return fftconvolve(u, g)[: len(u)]
