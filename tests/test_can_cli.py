@@ -8,7 +8,6 @@ import json
 import os
 import random
 import re
-import signal
 import subprocess
 import sys
 import time
@@ -17,6 +16,8 @@ import pytest
 from click.testing import CliRunner
 
 from pservo.cli.main import cli
+from pservo.devices.can import EmulatorProcess
+from pservo.errors import DeviceError
 from pservo.paths import calibration, calibrations_dir
 
 
@@ -45,24 +46,9 @@ def pservo(*args, **kwargs) -> subprocess.Popen:
 
 @pytest.fixture
 def emulator(tmp_path, request):
-    """`pservo emulate` in its own process; stopped with SIGTERM and reaped."""
-    layout = getattr(request, "param", "dbc")
-    rig = udp_rig(tmp_path, layout)
-    proc = pservo("--seed", "2", "emulate", "--rig", rig)
-    try:
-        line = proc.stdout.readline()  # printed once it serves
-        assert line.startswith("emulating"), (line, proc.stderr.read() if proc.poll() is not None else "")
-        yield proc, rig
-    finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(5)
-        proc.stdout.close()
-        proc.stderr.close()
+    """`pservo emulate` in its own process (the Python API for it); SIGTERM and reaped after."""
+    with EmulatorProcess(udp_rig(tmp_path, getattr(request, "param", "dbc")), seed=2) as proc:
+        yield proc
 
 
 def test_check_on_sim_moves_nothing():
@@ -84,8 +70,7 @@ def test_check_on_a_model_prints_a_table():
 
 @pytest.mark.parametrize("emulator", ["dbc", "canopen"], indirect=True)
 def test_check_over_can_against_a_separate_emulator_process(emulator):
-    proc, rig = emulator
-    result = invoke("--device", "can", "--rig", rig, "check", "--duration", "0.3", "--format", "json")
+    result = invoke("--device", "can", "--rig", emulator.rig_path, "check", "--duration", "0.3", "--format", "json")
     assert result.exit_code == 0, result.output
     report = json.loads(result.stdout)
     assert report["position_m"][1] == pytest.approx(0.3, abs=1e-4)
@@ -93,9 +78,9 @@ def test_check_over_can_against_a_separate_emulator_process(emulator):
     assert 500 < report["rate_hz"] < 1500  # one sensor frame per 1 ms sample
     assert report["age_max_s"] < 0.05
     assert report["link"]["node_state"] == "operational"
-    proc.send_signal(signal.SIGTERM)
-    assert proc.wait(10) == 0
-    assert "valve centred" in proc.stderr.read()
+    assert emulator.banner.startswith("emulating laski-can-")
+    assert emulator.stop() == 0  # SIGTERM: a clean stop
+    assert "valve centred" in emulator.stderr
 
 
 def test_check_without_a_node_exits_1_with_one_line(tmp_path):
@@ -125,3 +110,10 @@ def test_emulate_duration_exits_0(tmp_path):
             proc.wait(5)
     assert proc.returncode == 0, err
     assert out.startswith("emulating") and "dropped" in err
+
+
+def test_emulator_process_that_cannot_start_is_one_device_error(tmp_path):
+    rig = tmp_path / "rig.toml"
+    rig.write_text('[device]\nkind = "sim"\n')
+    with pytest.raises(DeviceError, match="did not start: .*not a CAN one"):
+        EmulatorProcess(rig).start()

@@ -10,6 +10,6 @@
 
 from pservo.devices.can.config import CanConfig, parse_can_section
 from pservo.devices.can.device import CanDevice, open_bus, open_can_device
-from pservo.devices.can.emulator import Emulator, Faults
+from pservo.devices.can.emulator import Emulator, EmulatorProcess, Faults
 
-__all__ = ["CanConfig", "parse_can_section", "CanDevice", "open_bus", "open_can_device", "Emulator", "Faults"]
+__all__ = ["CanConfig", "parse_can_section", "CanDevice", "open_bus", "open_can_device", "Emulator", "EmulatorProcess", "Faults"]

@@ -328,3 +328,72 @@ class Emulator:
         except can.CanError:
             # a real node's frame lost on a full bus: count it, go on
             self.stats["dropped"] += 1
+
+
+class EmulatorProcess:
+    """``pservo emulate`` in a child process (``python -m pservo``), for
+    benchmarks and tests that need the node outside their own process (over
+    ``udp_multicast``). Entering starts it and waits until it serves; leaving
+    (or :meth:`stop`) sends SIGTERM, waits, and reaps it (killing it only if it
+    does not stop within ``stop_timeout_s``).
+
+    ``args``: further ``pservo emulate`` options, e.g. ``("--drop", "0.1")``."""
+
+    def __init__(self, rig_path, *, seed: int | None = None, args: tuple = (), ready_timeout_s: float = 60.0, stop_timeout_s: float = 10.0):
+        self.rig_path = str(rig_path)
+        self.seed = seed
+        self.args = tuple(str(a) for a in args)
+        self.ready_timeout_s = ready_timeout_s
+        self.stop_timeout_s = stop_timeout_s
+        self.process = None
+        self.banner = ""  #: the line it printed when ready
+        self.stderr = ""  #: what it said on stderr, once stopped
+        self.returncode: int | None = None
+
+    def start(self) -> "EmulatorProcess":
+        import selectors
+        import subprocess
+        import sys
+
+        from pservo.errors import DeviceError
+
+        seed = ["--seed", str(self.seed)] if self.seed is not None else []
+        self.process = subprocess.Popen(
+            [sys.executable, "-m", "pservo", *seed, "emulate", "--rig", self.rig_path, *self.args],
+            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )
+        with selectors.DefaultSelector() as sel:
+            sel.register(self.process.stdout, selectors.EVENT_READ)
+            ready = sel.select(self.ready_timeout_s)
+        line = self.process.stdout.readline() if ready else ""
+        if not line.startswith("emulating"):
+            self.stop()
+            last = self.stderr.strip().splitlines()[-1:] or [f"not ready within {self.ready_timeout_s:g} s"]
+            raise DeviceError(f"pservo emulate did not start: {last[0]}")
+        self.banner = line.strip()
+        return self
+
+    def stop(self) -> int | None:
+        """SIGTERM, wait, reap; the exit status (0 for a clean stop)."""
+        import signal
+        import subprocess
+
+        proc = self.process
+        if proc is None:
+            return self.returncode
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+        try:
+            _, self.stderr = proc.communicate(timeout=self.stop_timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            _, self.stderr = proc.communicate()
+        self.returncode = proc.returncode
+        self.process = None
+        return self.returncode
+
+    def __enter__(self) -> "EmulatorProcess":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
