@@ -122,3 +122,22 @@ def test_realtime_paces_the_virtual_clock():
     for _ in range(50):
         dev.advance(1e-3)
     assert time.perf_counter() - start >= 0.049 - 1e-3  # never ahead of the wall clock
+
+
+def test_realtime_sim_is_paced_and_virtual_clock_sim_is_not():
+    import time
+
+    dev = open_device("sim", seed=0, realtime=True)
+    start = time.perf_counter()
+    for _ in range(30):
+        dev.advance(1e-3)
+    assert time.perf_counter() - start >= 0.029 - 1e-3
+    assert dev.read().t == pytest.approx(0.030)
+
+
+def test_nan_and_out_of_range_commands_are_clamped_by_the_device_base():
+    dev = open_device("sim", seed=0)
+    assert dev.command(float("nan")) == 5.0
+    assert dev.command(12.0) == 10.0 and dev.command(-3.0) == 0.0
+    with pytest.raises(BadInput, match="positive time step"):
+        dev.advance(-1e-3)

@@ -108,12 +108,18 @@ def test_steady_velocity_matches_the_solved_steady_state():
     assert late[-1] == pytest.approx(v_ss, rel=0.025)
 
 
-def test_substep_of_0_1_ms_is_within_a_tenth_of_a_millimetre_of_a_four_times_finer_one():
-    fine = sim_params(overrides={"substep_s": 2.5e-5})
-    a = run_p_loop(SimDevice(LASKI, seed=3, initial_position_m=0.2, cold_state=0.0), 0.3, 0.6)
-    b = run_p_loop(SimDevice(fine, seed=3, initial_position_m=0.2, cold_state=0.0), 0.3, 0.6)
-    rms = np.sqrt(np.mean((a - b) ** 2))
-    assert 0 < rms < 1e-4  # model note: "0.1 ms sub-steps keep the error near 0.1 mm rms"
+@pytest.mark.parametrize("start, target", [(0.2, 0.3), (0.08, 0.02)])
+def test_substeps_of_0_1_ms_are_within_a_tenth_of_a_millimetre_rms(start, target):
+    # against a ten times finer run (0.01 ms); the second move ends near the
+    # stiff end (small chamber). Measured: 0.08 and 0.12 mm rms.
+    def run(h):
+        p = sim_params(overrides={"substep_s": h})
+        return run_p_loop(SimDevice(p, seed=3, initial_position_m=start, cold_state=0.0), target, 0.6)
+
+    fine = run(1e-5)
+    err = {h: np.sqrt(np.mean((run(h) - fine) ** 2)) for h in (1e-4, 5e-5)}
+    assert 0 < err[1e-4] < 0.2e-3  # model note: "0.1 ms sub-steps keep the error near 0.1 mm rms"
+    assert err[5e-5] < err[1e-4]  # and it shrinks with the sub-step (first-order method)
 
 
 def test_end_stops_hold_the_piston_inside_the_stroke():

@@ -116,7 +116,12 @@ class _FractionalStep:
 
     def samples(self, j0: int, j1: int) -> np.ndarray:
         t = self._ts * np.arange(j0, j1, dtype=float)
-        g = np.asarray(self._step(self._tf, t), dtype=float).reshape(-1)
+        result = self._step(self._tf, t)
+        if isinstance(result, tuple):  # (t, y) like scipy.signal.step
+            result = result[-1]
+        g = np.asarray(result, dtype=float).reshape(-1)
+        if g.size != t.size:
+            raise BadInput(f"the step response of {self._tf} came back with {g.size} values for {t.size} times")
         if j0 == 0:
             g[0] = 0.0  # the held step starts just after t = 0
         if not np.all(np.isfinite(g)):
