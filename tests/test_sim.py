@@ -267,3 +267,21 @@ def test_closing_centres_the_valve():
     dev.close()
     assert dev.last_command_v == 5.0
     dev.close()  # idempotent
+
+
+@pytest.mark.parametrize("set_name", ["laski", "datasheet"])
+def test_violent_commands_keep_the_state_physical(set_name):
+    # full-opening bangs into both end stops and random levels for 5 s
+    p = sim_params(set_name)
+    rng = np.random.default_rng(17)
+    dev = SimDevice(p, seed=17, initial_position_m=0.3, cold_state=1.0)
+    volts = 5.0
+    for k in range(5000):
+        if k % 150 == 0:
+            volts = float(rng.choice([0.0, 10.0, rng.uniform(0.0, 10.0)]))
+        dev.command(volts)
+        dev.advance(TS)
+        st = dev.state
+        assert 0.0 <= st.x <= p.stroke_m
+        assert 0.5 * p.p_atm_pa < min(st.p1, st.p2) and max(st.p1, st.p2) < 1.5 * p.supply_pa
+        assert abs(st.v) < 4.0 and 0.0 <= st.w <= 1.0

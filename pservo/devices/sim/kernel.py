@@ -3,7 +3,9 @@
 
 Method and accuracy: identical to the reference (fixed explicit sub-steps,
 0.1 ms by default, same order of operations); the two agree to rounding
-(tested to 1e-9 m on positions over a simulated second). The state and the
+(tested to 1e-9 m on positions over a simulated second; measured 3e-16 m).
+The one shortcut: the Stribeck term (Fs' - Fc') exp(-(v/vs)^2) is skipped
+where exp(-(v/vs)^2) < 1e-30, which changes no result in double precision. The state and the
 parameters travel as float64 arrays so that a call from Python costs well
 under a microsecond of dispatch; ``cache=True`` keeps the compiled code on disk
 so that start-up after the first run stays quick.
