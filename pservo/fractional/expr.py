@@ -17,12 +17,14 @@ other sub-expression takes integer exponents only. Errors are
 
 from __future__ import annotations
 
+import math
 import re
 
 from pservo.errors import BadInput
 from pservo.fractional.fotf import FOTF
 
 _NUMBER = re.compile(r"(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?")
+_NAME = re.compile(r"[^\W\d]\w*")
 
 
 class ExpressionError(BadInput):
@@ -58,8 +60,11 @@ class _Parser:
         match = _NUMBER.match(self.text, self.pos)
         if not match:
             raise self._error("expected a number")
+        value = float(match.group(0))
+        if not math.isfinite(value):
+            raise self._error("number too large")
         self.pos = match.end()
-        return float(match.group(0))
+        return value
 
     # grammar --------------------------------------------------------------
     def parse(self) -> FOTF:
@@ -137,10 +142,11 @@ class _Parser:
 
     def _atom(self) -> FOTF:
         char = self._peek()
+        name = _NAME.match(self.text, self.pos)
+        if name and name.group(0) != "s":
+            raise self._error(f"unknown name {name.group(0)!r} (the only variable is s)")
         if char == "s":
             self.pos += 1
-            if self.pos < len(self.text) and (self.text[self.pos].isalnum() or self.text[self.pos] == "_"):
-                raise self._error("unknown name (the only variable is s)")
             return FOTF.s_power(1.0)
         if char == "(":
             self.pos += 1
@@ -149,8 +155,6 @@ class _Parser:
             return value
         if char and (char.isdigit() or char == "."):
             return FOTF.constant(self._number())
-        if char.isalpha() or char == "_":
-            raise self._error("unknown name (the only variable is s)")
         raise self._error("expected a number, s or '('")
 
 

@@ -19,6 +19,8 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from pservo.errors import BadInput
+
 Terms = tuple[tuple[float, float], ...]
 
 #: Exponents closer than this are the same power of s (float noise of sums).
@@ -29,7 +31,7 @@ def _normalise(terms: Iterable[tuple[float, float]]) -> Terms:
     merged: list[list[float]] = []
     for coef, expo in sorted(((float(c), float(e)) for c, e in terms), key=lambda t: -t[1]):
         if not (math.isfinite(coef) and math.isfinite(expo)):
-            raise ValueError(f"non-finite term {coef}*s^{expo}")
+            raise BadInput(f"non-finite term {coef}*s^{expo}")
         if merged and abs(merged[-1][1] - expo) <= EXPONENT_TOL:
             merged[-1][0] += coef
         else:
