@@ -141,3 +141,9 @@ def test_nan_and_out_of_range_commands_are_clamped_by_the_device_base():
     assert dev.command(12.0) == 10.0 and dev.command(-3.0) == 0.0
     with pytest.raises(BadInput, match="positive time step"):
         dev.advance(-1e-3)
+
+
+def test_a_closed_loop_model_is_not_a_plant():
+    # G(s) maps the set point (m) to the position: the model device refuses it
+    with pytest.raises(BadInput, match=r"reference \(m\).*valve volts"):
+        open_device("model:G")

@@ -69,6 +69,13 @@ def open_device(spec: str, rig_path: Path | None = None, seed: int | None = None
         if not model_spec:
             raise BadInput("device 'model:' needs a model: a file, G, H, H_fo, or an expression in s")
         model = resolve_model(model_spec)
+        unit_in, unit_out = model.input.get("unit", "V"), model.output.get("unit", "m")
+        if unit_in != "V" or unit_out != "m":
+            # e.g. G(s): a closed-loop model from the set point (m), not a plant
+            raise BadInput(
+                f"model {model_spec!r} maps {model.input.get('name', '?')} ({unit_in}) to "
+                f"{model.output.get('name', '?')} ({unit_out}); the model device needs valve volts (V) to position (m)"
+            )
         rig = resolve_rig(rig_path, "model")
         options = model_options(rig.section("model"), f"rig file {rig.path} [model]")
         return ModelDevice(model.tf, seed, rig=rig, realtime=realtime, model_spec=model_spec, **options)
