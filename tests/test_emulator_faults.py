@@ -5,6 +5,8 @@ own command timeout when the master is gone."""
 
 from __future__ import annotations
 
+import time
+
 import pytest
 
 from pservo.devices.can import Faults
@@ -139,3 +141,19 @@ def test_close_centres_the_valve_at_once():
 def test_bad_faults_are_bad_input(faults):
     with pytest.raises(BadInput):
         Faults(**faults)
+
+
+def test_bus_off_in_free_mode_raises_at_the_next_read():
+    rig = can_rig("canopen", "free")
+    with served(rig, plant=RampPlant()) as (emulator, device):
+        device.command(CENTRE)
+        device.read()
+        emulator.inject(bus_off_after_s=0.0)
+        assert wait_until(lambda: emulator.bus_off, 1.0)
+        with pytest.raises(DeviceError, match="bus-off"):
+            for _ in range(100):
+                device.read()
+                time.sleep(0.002)
+        with pytest.raises(DeviceError, match="bus-off"):
+            device.command(6.0)  # refused: the bus failed, only centre is still tried
+    assert emulator.valve_v == CENTRE
