@@ -135,3 +135,18 @@ def test_fractional_model_step_matches_talbot_inversion():
     for n in (5, 20, 50, 100, 200):
         assert got[n - 1] == pytest.approx(g(n * TS), rel=1e-6, abs=1e-9)
     assert math.isfinite(got[-1])
+
+
+@pytest.mark.parametrize(
+    "text, exact",
+    [
+        ("2", lambda t: 2.0 + 0 * t),  # a pure gain: the held step is there at the next instant
+        ("1/s^2", lambda t: t**2 / 2),  # double integrator
+        ("(s+2)/(s+1)", lambda t: 2 - np.exp(-t)),  # biproper: direct feedthrough 1
+    ],
+)
+def test_textbook_step_responses(text, exact):
+    dev = ModelDevice(parse(text), seed=0, initial_position_m=0.0)
+    got = _device_run(dev, [1.0] * 50)
+    t = np.arange(1, 51) * TS
+    assert np.allclose(got, exact(t), rtol=1e-12, atol=1e-14)
