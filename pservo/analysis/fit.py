@@ -1,0 +1,302 @@
+"""Model fits of the paper: the step model G(s) and the frequency models H(s), H_FO(s).
+
+- ``tf3`` (step identification, time domain, output error):
+  G(s) = K / ((1 + 2 zeta Tw s + (Tw s)^2) (1 + Tp s)), from the set point to the
+  position of the proportional loop. The model is discretised exactly for a
+  held input (zero-order hold, scipy ``cont2discrete``) and its response to the
+  recorded reference is fitted to the recorded position by bounded nonlinear
+  least squares (scipy ``least_squares``, trust-region reflective).
+- ``int`` and ``fo`` (frequency identification): with U_k, Y_k the input and
+  output Fourier coefficients at the non-zero odd harmonics
+  (:mod:`pservo.analysis.dft`), minimise the paper's
+  J = sum_k |Y_k - H(j w_k) zoh(w_k) U_k|^2
+  for H(s) = K / (s (T1 s^2 + T2 s + 1)) and H(s) = K / (s (T1 s^q1 + T2 s^q2 + 1)),
+  orders bounded to ``Q1_BOUNDS`` and ``Q2_BOUNDS``. The start of ``int`` is
+  Levy's linear equation-error estimate (Levy, IRE Trans. Automatic Control
+  4, 1959, 37-43); ``fo`` starts from the ``int`` fit (q1 = 2, q2 = 1) and from
+  a few other orders, keeping the best. zoh(w) is the zero-order-hold factor
+  (the record's input is held between samples; :func:`dft.zoh_factor`).
+
+Uncertainties: one standard deviation from the Jacobian at the optimum,
+cov = s^2 (J^T J)^-1 with s^2 = RSS / (n_obs - n_par) (Gauss-Newton
+linearisation; Seber and Wild, *Nonlinear Regression*, Wiley 1989, sec. 2.1).
+They are as good as the residuals are white; treat them as a scale.
+
+Fit % is MATLAB's ``compare``: 100 (1 - ||y - yhat|| / ||y - mean(y)||).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import optimize, signal
+
+from pservo.analysis.dft import Harmonics, periodic_response, zoh_factor
+from pservo.errors import BadInput, RunFailed
+from pservo.fractional import FOTF, parse
+
+#: Bounds of the fractional orders of H_FO (the paper's 1.717 and 0.978 inside).
+Q1_BOUNDS = (1.2, 2.0)
+Q2_BOUNDS = (0.2, 1.2)
+
+METHODS = ("tf3", "int", "fo")
+
+
+@dataclass
+class FitResult:
+    """A fitted model: what it is, how well it fits, and its parameters."""
+
+    method: str  #: "tf3", "int" or "fo"
+    expression: str  #: the model as text in s (parseable by pservo.fractional.parse)
+    parameters: dict  #: name -> value
+    uncertainties: dict  #: name -> one standard deviation
+    J: float  #: the minimised cost (sum of squared residuals; m^2 for tf3 per sample)
+    fit_percent: float  #: MATLAB compare fit %, of the simulated response against the record
+    n_points: int  #: samples (tf3) or harmonics (int, fo) fitted
+    extra: dict = field(default_factory=dict)  #: method details (harmonics, window, ...)
+
+    @property
+    def tf(self) -> FOTF:
+        return parse(self.expression)
+
+
+def fit_percent(y: np.ndarray, yhat: np.ndarray) -> float:
+    """MATLAB ``compare`` fit: 100 (1 - ||y - yhat||_2 / ||y - mean(y)||_2) (%)."""
+    y = np.asarray(y, dtype=float)
+    yhat = np.asarray(yhat, dtype=float)
+    spread = np.linalg.norm(y - y.mean())
+    if spread == 0:
+        raise BadInput("the recorded output does not vary: nothing to fit")
+    return float(100.0 * (1.0 - np.linalg.norm(y - yhat) / spread))
+
+
+def _g(x: float) -> str:
+    return f"{x:.6g}"
+
+
+def _uncertainties(jac: np.ndarray, residuals: np.ndarray) -> np.ndarray:
+    n_obs, n_par = jac.shape
+    dof = max(n_obs - n_par, 1)
+    s2 = float(residuals @ residuals) / dof
+    try:
+        cov = np.linalg.pinv(jac.T @ jac) * s2
+    except np.linalg.LinAlgError:  # pragma: no cover - pinv rarely fails
+        return np.full(n_par, math.inf)
+    return np.sqrt(np.clip(np.diag(cov), 0.0, None))
+
+
+# ---------------------------------------------------------------------------
+# tf3: step identification
+# ---------------------------------------------------------------------------
+
+TF3_NAMES = ("K", "Tw", "zeta", "Tp")
+_TF3_LOWER = np.array([1e-3, 1e-3, 0.05, 1e-4])
+_TF3_UPPER = np.array([10.0, 2.0, 3.0, 2.0])
+
+
+def tf3_expression(K: float, Tw: float, zeta: float, Tp: float) -> str:
+    return f"{_g(K)}/((1+{_g(2 * zeta * Tw)}*s+{_g(Tw * Tw)}*s^2)*(1+{_g(Tp)}*s))"
+
+
+def _tf3_response(p: np.ndarray, r: np.ndarray, ts: float, y0: float) -> np.ndarray:
+    K, Tw, zeta, Tp = p
+    den = np.polymul([Tw * Tw, 2 * zeta * Tw, 1.0], [Tp, 1.0])
+    numd, dend, _ = signal.cont2discrete(([K], den), ts, method="zoh")
+    return y0 + signal.lfilter(np.ravel(numd), dend, r - r[0])
+
+
+def fit_tf3(reference: np.ndarray, position: np.ndarray, ts: float) -> FitResult:
+    """Fit G(s) = K / ((1 + 2 zeta Tw s + (Tw s)^2)(1 + Tp s)) to a step record.
+
+    ``reference`` and ``position`` (m) sampled every ``ts`` s; the record starts
+    at rest: yhat = y[0] + G * (r - r[0]), the set point held between samples.
+    J is the sum of squared position residuals (m^2).
+    """
+    r = np.asarray(reference, dtype=float)
+    y = np.asarray(position, dtype=float)
+    if r.shape != y.shape or r.ndim != 1 or len(r) < 20:
+        raise BadInput("a step fit needs equal-length reference and position records of at least 20 samples")
+    if not (np.all(np.isfinite(r)) and np.all(np.isfinite(y))):
+        raise BadInput("the record holds non-finite samples")
+    if np.ptp(r) <= 0:
+        raise BadInput("the reference has no step: nothing to identify")
+    y0 = float(y[0])
+
+    def residuals(p):
+        return _tf3_response(p, r, ts, y0) - y
+
+    best = None
+    for Tw in (0.02, 0.05, 0.1):  # a small grid of starts guards against local minima
+        for Tp in (0.02, 0.08):
+            x0 = np.array([1.0, Tw, 0.7, Tp])
+            sol = optimize.least_squares(residuals, x0, bounds=(_TF3_LOWER, _TF3_UPPER), x_scale="jac", max_nfev=400)
+            if best is None or sol.cost < best.cost:
+                best = sol
+    p = best.x
+    yhat = _tf3_response(p, r, ts, y0)
+    sig = _uncertainties(best.jac, best.fun)
+    K, Tw, zeta, Tp = (float(v) for v in p)
+    return FitResult(
+        method="tf3",
+        expression=tf3_expression(K, Tw, zeta, Tp),
+        parameters=dict(zip(TF3_NAMES, (K, Tw, zeta, Tp))),
+        uncertainties=dict(zip(TF3_NAMES, (float(v) for v in sig))),
+        J=float(best.fun @ best.fun),
+        fit_percent=fit_percent(y, yhat),
+        n_points=len(y),
+        extra={"yhat": yhat},
+    )
+
+
+# ---------------------------------------------------------------------------
+# int and fo: frequency identification
+# ---------------------------------------------------------------------------
+
+INT_NAMES = ("K", "T1", "T2")
+FO_NAMES = ("K", "T1", "q1", "T2", "q2")
+
+
+def int_response(p, w: np.ndarray) -> np.ndarray:
+    """K / (jw (T1 (jw)^2 + T2 jw + 1))."""
+    K, T1, T2 = p
+    s = 1j * np.asarray(w, dtype=float)
+    return K / (s * (T1 * s * s + T2 * s + 1.0))
+
+
+def fo_response(p, w: np.ndarray) -> np.ndarray:
+    """K / (jw (T1 (jw)^q1 + T2 (jw)^q2 + 1)), principal branch (exact)."""
+    K, T1, q1, T2, q2 = p
+    w = np.asarray(w, dtype=float)
+    jw_q1 = w**q1 * np.exp(0.5j * np.pi * q1)
+    jw_q2 = w**q2 * np.exp(0.5j * np.pi * q2)
+    return K / (1j * w * (T1 * jw_q1 + T2 * jw_q2 + 1.0))
+
+
+def int_expression(K: float, T1: float, T2: float) -> str:
+    return f"{_g(K)}/(s*({_g(T1)}*s^2+{_g(T2)}*s+1))"
+
+
+def fo_expression(K: float, T1: float, q1: float, T2: float, q2: float) -> str:
+    return f"{_g(K)}/(s*({_g(T1)}*s^{_g(q1)}+{_g(T2)}*s^{_g(q2)}+1))"
+
+
+def _stack(z: np.ndarray) -> np.ndarray:
+    return np.concatenate([z.real, z.imag])
+
+
+def levy_int_start(h: Harmonics) -> np.ndarray:
+    """Levy's linear estimate of (K, T1, T2): Y s (T1 s^2 + T2 s + 1) = K U, least squares."""
+    s = 1j * h.w
+    # unknowns (K, T1, T2): -K U + T1 s^3 Y + T2 s^2 Y = -s Y; scaled per row by 1/|s Y|
+    a = np.column_stack([-h.u, s**3 * h.y, s**2 * h.y])
+    b = -s * h.y
+    scale = 1.0 / np.maximum(np.abs(b), 1e-300)
+    a, b = a * scale[:, None], b * scale
+    sol, *_ = np.linalg.lstsq(np.vstack([a.real, a.imag]), np.concatenate([b.real, b.imag]), rcond=None)
+    return sol
+
+
+def _fit_frequency(h: Harmonics, ts: float, model, x0s, lower, upper):
+    zoh = zoh_factor(h.w, ts)
+    # Parameters are fitted in log scale (all positive) so that K ~ 1 and T1 ~ 1e-3 are equally conditioned.
+    log_lower, log_upper = np.log(lower), np.log(upper)
+
+    def residuals(z):
+        return _stack(h.y - model(np.exp(z), h.w) * zoh * h.u)
+
+    best = None
+    for x0 in x0s:
+        z0 = np.clip(np.log(np.clip(x0, lower, upper)), log_lower + 1e-9, log_upper - 1e-9)
+        sol = optimize.least_squares(residuals, z0, bounds=(log_lower, log_upper), method="trf", max_nfev=2000,
+                                     xtol=1e-12, ftol=1e-12, gtol=1e-12)
+        if best is None or sol.cost < best.cost:
+            best = sol
+    p = np.exp(best.x)
+    # Uncertainties in the natural parameters: d/dp = d/dz / p.
+    sig = _uncertainties(best.jac / p[None, :], best.fun)
+    return p, sig, float(best.fun @ best.fun)
+
+
+def _frequency_result(method, names, expression, p, sig, J, h, u_record, y_record, ts) -> FitResult:
+    params = {n: float(v) for n, v in zip(names, p)}
+    model = int_response if method == "int" else fo_response
+    yhat = periodic_response(lambda w: model(p, w), u_record, ts, float(np.mean(y_record)))
+    result = FitResult(
+        method=method,
+        expression=expression,
+        parameters=params,
+        uncertainties={n: float(v) for n, v in zip(names, sig)},
+        J=J,
+        fit_percent=fit_percent(y_record, yhat),
+        n_points=len(h.k),
+        extra={"yhat": yhat, "harmonics": h},
+    )
+    check_stable(result)
+    return result
+
+
+def fit_int(h: Harmonics, ts: float, u_record: np.ndarray, y_record: np.ndarray) -> FitResult:
+    """Fit H(s) = K / (s (T1 s^2 + T2 s + 1)) to the harmonics (minimises J).
+
+    ``u_record``, ``y_record``: the analysed whole periods (for the fit %)."""
+    lower = np.array([1e-6, 1e-9, 1e-6])
+    upper = np.array([1e4, 10.0, 10.0])
+    start = levy_int_start(h)
+    x0s = [np.abs(start), np.array([1.0, 1e-3, 0.03])]
+    p, sig, J = _fit_frequency(h, ts, int_response, x0s, lower, upper)
+    return _frequency_result("int", INT_NAMES, int_expression(*p), p, sig, J, h, u_record, y_record, ts)
+
+
+def fit_fo(
+    h: Harmonics, ts: float, u_record: np.ndarray, y_record: np.ndarray, start: FitResult | None = None
+) -> FitResult:
+    """Fit H(s) = K / (s (T1 s^q1 + T2 s^q2 + 1)), q1 in Q1_BOUNDS, q2 in Q2_BOUNDS (minimises J).
+
+    Starts from the integer fit (``start``, computed if not given) at q1 = 2,
+    q2 = 1 and from a few interior orders; keeps the lowest J."""
+    if start is None:
+        start = fit_int(h, ts, u_record, y_record)
+    K, T1, T2 = (start.parameters[n] for n in INT_NAMES)
+    lower = np.array([1e-6, 1e-9, Q1_BOUNDS[0], 1e-6, Q2_BOUNDS[0]])
+    upper = np.array([1e4, 10.0, Q1_BOUNDS[1], 10.0, Q2_BOUNDS[1]])
+    x0s = [np.array([K, T1, q1, T2, q2]) for q1, q2 in ((1.999, 0.999), (1.7, 0.95), (1.5, 0.9))]
+    p, sig, J = _fit_frequency(h, ts, fo_response, x0s, lower, upper)
+    return _frequency_result("fo", FO_NAMES, fo_expression(*p), p, sig, J, h, u_record, y_record, ts)
+
+
+def check_stable(result: FitResult) -> None:
+    """RunFailed if the fitted model, its integrator aside, is not stable.
+
+    tf3 and int: all coefficients positive (Routh-Hurwitz for orders 1 and 2).
+    fo: no zero of T1 s^q1 + T2 s^q2 + 1 in the right half plane, counted by
+    the argument principle (:func:`_fo_unstable_zeros`).
+    """
+    p = result.parameters
+    if result.method in ("tf3", "int"):
+        if not all(v > 0 for v in p.values()):
+            raise RunFailed(f"the fitted {result.method} model is unstable ({result.expression})")
+        return
+    n = _fo_unstable_zeros(p["T1"], p["q1"], p["T2"], p["q2"])
+    if n:
+        raise RunFailed(f"the fitted fo model is unstable: {n} pole(s) in the right half plane ({result.expression})")
+
+
+def _fo_unstable_zeros(T1: float, q1: float, T2: float, q2: float) -> int:
+    """Zeros of D(s) = T1 s^q1 + T2 s^q2 + 1 in the closed right half plane (principal sheet).
+
+    Argument principle on the contour up the imaginary axis and back around a
+    large half circle: for D with D(0) = 1 and leading term T1 s^q1, the number
+    of zeros is (Delta arg D along s = jw, w from 0 to inf) / pi + q1 / 2
+    (the large arc turns the argument by -q1 pi on the way round; D is
+    conjugate-symmetric so the negative half axis doubles the positive one).
+    The phase is unwrapped on a dense logarithmic grid (Bode, Matignon's
+    stability via the argument principle; Matignon 1996, IMACS CESA).
+    """
+    w = np.logspace(-6, 8, 20001)
+    d = T1 * w**q1 * np.exp(0.5j * np.pi * q1) + T2 * w**q2 * np.exp(0.5j * np.pi * q2) + 1.0
+    dphi = np.unwrap(np.angle(d))
+    change = dphi[-1] - dphi[0]  # -> q1 pi / 2 for a stable D
+    zeros = (q1 * np.pi / 2 - change) / np.pi
+    return max(int(round(zeros)), 0)

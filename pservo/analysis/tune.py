@@ -1,0 +1,203 @@
+"""Tune PID and PI^lambda D^mu controllers on a model by minimising ISE.
+
+Cost: the tracking references of the track protocol (sine, step, ramp,
+multi-step, each relative to its start position), simulated on the model with
+valve saturation by :class:`pservo.analysis.loopsim.Loop`;
+
+    cost(g) = sum_ref ISE_ref(g) / ISE_ref(g0)
+
+with g0 the start, so each reference weighs the same whatever its scale
+(a saturated 10 cm step otherwise outweighs a sine by orders of magnitude).
+
+Search: Nelder-Mead simplex (Nelder and Mead, Computer Journal 7, 1965,
+308-313; scipy ``minimize(method="Nelder-Mead")``) on log-gains (all gains
+positive) and bounded orders 0 < lambda <= 1, 0 <= mu < 2; it needs no
+gradient, and the cost has kinks where the valve saturates. As the paper
+does for the FOPID: start from the PID gains (lambda = mu = 1), tune lambda
+and mu, then all five. PID start: P crossover where the plant's phase is
+-120 deg (60 deg margin), Ki = Kp w_c / 20, Kd = Kp / (4 w_c).
+
+A tuning diverges when the cost is not finite at the start, when the result is
+worse than the start, or when the tuned loop (ideal controller, continuous
+plant) is unstable: RunFailed.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import optimize
+
+from pservo.analysis.loopsim import Gains, Loop
+from pservo.errors import BadInput, RunFailed
+from pservo.fractional import FOTF
+
+TRACK_REFS = ("sine", "step", "ramp", "multistep")
+LAM_BOUNDS = (0.005, 1.0)
+MU_BOUNDS = (0.0, 1.99)
+
+
+def track_references(ts: float | None = None, protocol=None, refs=TRACK_REFS) -> dict[str, np.ndarray]:
+    """The references of the track protocol (shipped by default), each relative
+    to its start position (m), on the sample grid of ``ts`` (protocol's by default)."""
+    from pservo.protocols.files import load_protocol
+    from pservo.protocols.plans import track_plan
+
+    proto = load_protocol(protocol, "track")
+    out = {}
+    for ref in refs:
+        plan = track_plan(proto, ref, ts=ts)
+        out[ref] = np.asarray(plan.reference, dtype=float) - plan.start_m
+    return out
+
+
+def pid_start(plant: FOTF) -> Gains:
+    """A sensible PID start from the plant's frequency response (see module doc)."""
+    w = np.logspace(-2, 4, 3000)
+    h = plant.freqresp(w)
+    phase = np.degrees(np.unwrap(np.angle(h)))
+    idx = np.nonzero(phase <= -120.0)[0]
+    if len(idx) == 0:
+        raise BadInput(f"the plant {plant} never reaches -120 deg of phase: no start for a PID")
+    wc = float(w[idx[0]])
+    kp = 1.0 / float(np.abs(h[idx[0]]))
+    return Gains(kp=kp, ki=kp * wc / 20.0, kd=kp / (4.0 * wc))
+
+
+@dataclass
+class TuneResult:
+    controller: str  #: "pid" or "fopid"
+    start: Gains
+    gains: Gains
+    ise_before: dict  #: ref -> ISE (m^2 s) at the start
+    ise_after: dict  #: ref -> ISE (m^2 s) tuned
+    cost_before: float
+    cost_after: float
+    evaluations: int
+    seconds: float
+    stages: list = field(default_factory=list)  #: (name, cost after the stage)
+
+
+class _Cost:
+    """cost(g) = sum ISE_ref(g) / ISE_ref(norm); counts evaluations."""
+
+    def __init__(self, loop: Loop, refs: dict, norm: dict):
+        self.loop, self.refs, self.norm = loop, refs, norm
+        self.evaluations = 0
+
+    def ise(self, g: Gains) -> dict:
+        self.evaluations += 1
+        return {name: self.loop.ise(g, r) for name, r in self.refs.items()}
+
+    def __call__(self, g: Gains) -> float:
+        values = self.ise(g)
+        total = sum(values[k] / self.norm[k] for k in values)
+        return total if math.isfinite(total) else 1e30
+
+
+def _minimise(fun, x0, bounds, max_evals: int):
+    res = optimize.minimize(
+        fun, x0, method="Nelder-Mead", bounds=bounds,
+        options={"maxfev": max_evals, "xatol": 1e-4, "fatol": 1e-6, "adaptive": len(x0) > 3},
+    )
+    return res.x, float(res.fun)
+
+
+def _log_bounds(g: Gains, decades: float = 3.0):
+    return [(math.log(v) - decades * math.log(10), math.log(v) + decades * math.log(10)) for v in (g.kp, g.ki, g.kd)]
+
+
+def tune(
+    plant: FOTF,
+    controller: str,
+    refs: dict[str, np.ndarray],
+    ts: float,
+    *,
+    u_min: float = -5.0,
+    u_max: float = 5.0,
+    start: Gains | None = None,
+    max_evals: int = 600,
+) -> TuneResult:
+    """Tune a ``"pid"`` or ``"fopid"`` controller for ``plant`` (valve V -> m).
+
+    ``refs``: name -> reference relative to its start (m), sampled every ``ts``.
+    ``start``: the PID start (``"pid"``: :func:`pid_start` by default) or the
+    PID gains the FOPID starts from (``"fopid"``: a PID tuned first by default).
+    ``max_evals`` bounds each Nelder-Mead stage.
+    """
+    if controller not in ("pid", "fopid"):
+        raise BadInput(f"unknown controller type {controller!r}: expected pid or fopid")
+    if not refs:
+        raise BadInput("no references to tune on")
+    t0 = time.perf_counter()
+    loop = Loop(plant, ts, u_min, u_max)
+    evaluations = 0
+    stages = []
+    if start is None:
+        start = pid_start(plant)
+        if controller == "fopid":
+            pid = tune(plant, "pid", refs, ts, u_min=u_min, u_max=u_max, max_evals=max_evals)
+            evaluations += pid.evaluations
+            stages.append(("pid", pid.cost_after))
+            start = pid.gains
+    start = Gains(start.kp, start.ki, start.kd, 1.0, 1.0) if controller == "pid" else start
+    if min(start.kp, start.ki, start.kd) <= 0:
+        raise BadInput(f"start gains must be positive: {start}")
+    before = {name: loop.ise(start, r) for name, r in refs.items()}
+    if not all(math.isfinite(v) and v > 0 for v in before.values()):
+        raise RunFailed(f"the loop diverges at the start gains {start.expression()} on {plant}")
+    cost = _Cost(loop, refs, before)
+
+    def gains_of(x, lam, mu):
+        return Gains(math.exp(x[0]), math.exp(x[1]), math.exp(x[2]), lam, mu)
+
+    x = np.log([start.kp, start.ki, start.kd])
+    lam, mu = start.lam, start.mu
+    if controller == "pid":
+        x, c = _minimise(lambda z: cost(gains_of(z, 1.0, 1.0)), x, _log_bounds(start), max_evals)
+        stages.append(("kp ki kd", c))
+    else:
+        fixed = x.copy()
+        o, c = _minimise(lambda z: cost(gains_of(fixed, z[0], z[1])), np.array([min(lam, 0.999), mu]),
+                         [LAM_BOUNDS, MU_BOUNDS], max_evals)
+        lam, mu = float(o[0]), float(o[1])
+        stages.append(("lambda mu", c))
+        z0 = np.r_[x, lam, mu]
+        bounds = _log_bounds(start) + [LAM_BOUNDS, MU_BOUNDS]
+        z, c = _minimise(lambda z: cost(gains_of(z[:3], z[3], z[4])), z0, bounds, max_evals)
+        x, lam, mu = z[:3], float(z[3]), float(z[4])
+        stages.append(("all five", c))
+    gains = gains_of(x, lam, mu)
+    after = {name: loop.ise(gains, r) for name, r in refs.items()}
+    cost_after = sum(after[k] / before[k] for k in after)
+    cost_before = float(len(before))
+    if not math.isfinite(cost_after) or cost_after > cost_before * (1 + 1e-9):
+        raise RunFailed(f"the {controller} tuning diverged (cost {cost_after:g} against {cost_before:g} at the start)")
+    check_loop_stable(plant, gains)
+    return TuneResult(controller, start, gains, before, after, cost_before, cost_after,
+                      evaluations + cost.evaluations, time.perf_counter() - t0, stages)
+
+
+def check_loop_stable(plant: FOTF, gains: Gains) -> None:
+    """RunFailed if the unity-feedback loop of ``plant`` with the ideal controller is unstable."""
+    from pservo.fractional.stability import is_stable
+
+    c = FOTF(((gains.kp, 0.0), (gains.ki, -gains.lam), (gains.kd, gains.mu)))
+    loop = (c * plant).feedback(1.0)
+    if not is_stable(loop):
+        raise RunFailed(f"the tuned loop is unstable: {gains.expression()} on {plant}")
+
+
+def ise_map(loop: Loop, refs: dict[str, np.ndarray], gains: Gains, lam: np.ndarray, mu: np.ndarray) -> np.ndarray:
+    """Total ISE (m^2 s, summed over ``refs``) at each (lambda, mu) of the grid, gains fixed:
+    the paper's Fig. 6. Shape (len(mu), len(lam)); inf where the loop diverges."""
+    out = np.empty((len(mu), len(lam)))
+    for i, m in enumerate(mu):
+        for j, l in enumerate(lam):
+            g = Gains(gains.kp, gains.ki, gains.kd, float(l), float(m))
+            total = sum(loop.ise(g, r) for r in refs.values())
+            out[i, j] = total if math.isfinite(total) and total < 1e6 else math.inf
+    return out
