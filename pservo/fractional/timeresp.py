@@ -10,12 +10,13 @@ Talbot-type contour of Weideman & Trefethen (Trefethen, Weideman & Schmelzer,
     s(theta) = (N/t) (-0.6122 + 0.5017 theta cot(0.6407 theta) + 0.2645 i theta),
     theta in (-pi, pi),  midpoint rule with N nodes,
 
-whose error decays like 3.89^-N when F is analytic off the negative real axis;
-with N = 32 the discretisation error is far below the rounding floor, about
-1e-14 relative to the size of the response.  By conjugate symmetry only the
-N/2 nodes with theta > 0 are evaluated.  Because s = (N/t) zeta_k, every power
-s^a is (N/t)^a zeta_k^a: an outer product of two vectors, so a response over
-14 000 instants costs a few milliseconds.
+whose error decays like 3.89^-N when F is analytic off the negative real axis
+while rounding grows like eps exp(0.171 N); measured here on s^-0.5, 1/(s+1)
+and 1/(s^0.5+1): 1e-8 at N = 16, 2e-13 at N = 24, 2e-15 at N = 28 (the
+optimum), 1e-13 at N = 32 and 1e-11 at N = 64, so N = 28.  By conjugate
+symmetry only the N/2 = 14 nodes with theta > 0 are evaluated.  Because
+s = (N/t) zeta_k, every power s^a is (N/t)^a zeta_k^a: an outer product of two
+vectors, so a response over 14 000 instants costs a few milliseconds.
 
 Why this contour and not a plain fixed-Talbot or hyperbola: it has the best
 convergence rate of the three (W-T 2006) and it stays on the principal sheet
@@ -34,9 +35,10 @@ the initial-value theorem, y(0+) = lim s F(s), s -> +inf.
 Measured accuracy (tests/test_timeresp.py, bench/fo_accuracy.py), uniform grid
 on [0, 5] s, dt = 1e-3, against independent mpmath references:
 step of 1/(s^a+1), a in {0.3, 0.5, 0.8, 1.2, 1.5, 1.8}: max abs error
-<= 2e-13; the paper's loop H_FO C_FO / (1 + H_FO C_FO) on [0, 1.4] s:
-<= 1e-12.  ZOH responses are exact sums of delayed steps, evaluated by FFT
-convolution (adds ~1e-15 * sum|u| * max|step| of rounding).
+<= 5e-14; the paper's loop H_FO C_FO / (1 + H_FO C_FO) on [0, 1.4] s:
+<= 1e-14 (mpmath de Hoog at 25 digits).  ZOH responses are exact sums of
+delayed steps, evaluated by FFT convolution (adds ~1e-15 * sum|u| * max|step|
+of rounding).
 """
 
 from __future__ import annotations
@@ -51,7 +53,7 @@ from pservo.fractional.fotf import FOTF, Terms
 from pservo.fractional.stability import denominator_poles
 
 #: Number of contour nodes (the midpoint rule uses N/2 of them by symmetry).
-TALBOT_NODES = 32
+TALBOT_NODES = 28
 #: Instants inverted per block (bounds the memory of the node grid).
 _BLOCK = 8192
 
