@@ -234,8 +234,9 @@ def test_paced_run_records_lateness(tmp_path):
     result = _track(tmp_path, Integrator(), PController(4.0), ref="step", amplitude=0.05, offset=0.25,
                     duration=0.3, realtime=True)
     rec = open_run(result.path)
-    late = rec.signals["lateness"][:-1]
-    assert np.isfinite(late).all() and late.min() >= 0.0
+    late = rec.signals["lateness"]
+    assert np.isnan(late[0]) and np.isnan(late[-1])  # tick 0 runs before the schedule starts; the centring sample
+    assert np.isfinite(late[1:-1]).all() and late[1:-1].min() >= 0.0
     assert result.summary["paced"] and math.isfinite(result.metrics["lateness_p99"])
 
 

@@ -36,8 +36,10 @@ _protocol_option = click.option(
 
 
 class _ProgressView:
-    """A rich progress bar driven by the runner's callback; refreshed at most 5 times a second
-    from the loop's thread (no refresh thread competing with a paced loop)."""
+    """Progress from the runner's callback, on stderr. A run on a virtual clock
+    gets a rich bar refreshed at most 5 times a second from the loop's thread (no
+    refresh thread); a paced run, where rendering a bar (about a millisecond)
+    would make ticks late, gets one short plain line a second."""
 
     def __init__(self, app: AppContext, title: str):
         self._bar = Progress(
@@ -52,6 +54,8 @@ class _ProgressView:
         self._title = title
         self._task = None
         self._last = 0.0
+        self._quiet = app.verbosity < 0
+        self._stream = app.err.file
 
     def __enter__(self):
         return self
@@ -61,6 +65,15 @@ class _ProgressView:
             self._bar.stop()
 
     def __call__(self, p) -> None:
+        if self._quiet:
+            return
+        if p.paced:
+            now = time.monotonic()
+            if now - self._last >= 1.0:
+                self._last = now
+                self._stream.write(f"{self._title}: {p.phase} t {p.t_s:.1f}/{p.duration_s:.1f} s, "
+                                   f"e {p.error_m * 1e3:+.3f} mm\n")
+            return
         if self._task is None:  # started on the first report: bad input prints nothing but its one line
             self._bar.start()
             self._task = self._bar.add_task(self._title, total=p.duration_s, phase="", t=0.0, left=p.duration_s, err=0.0)

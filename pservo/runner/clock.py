@@ -10,7 +10,8 @@ counter's resolution (well under 1 us). See e.g. the PREEMPT_RT "cyclictest"
 measurement loop, which uses absolute deadlines (clock_nanosleep with
 TIMER_ABSTIME) for the same reason.
 
-``wait(k)`` returns the tick's lateness: its start minus its deadline (s).
+The loop runs tick 0 unpaced and calls :meth:`DeadlineClock.start` after it,
+so first-time costs are not counted. ``wait(k)`` returns the tick's lateness: its start minus its deadline (s).
 A tick later than the next deadline (lateness >= ts) is an overrun; the
 loop then runs the late ticks back to back, so sample k always belongs to
 the deadline t_0 + k ts.
@@ -45,8 +46,8 @@ class DeadlineClock:
         self._t0 = 0.0
 
     def start(self) -> None:
-        # The first deadline one sample from now leaves time to settle into the schedule.
-        self._t0 = time.perf_counter() + self.ts
+        """Anchor the schedule: deadline k is ``now + k ts`` (tick 0 is the one just done)."""
+        self._t0 = time.perf_counter()
 
     def wait(self, k: int) -> float:
         deadline = self._t0 + k * self.ts

@@ -7,7 +7,8 @@ Each tick k (t_k = k ts): wait for the tick's deadline (wall clock) or not
 virtual-clock device advance it by ts. The record goes into one
 preallocated array; a block of at most 0.2 s of run time is written and
 flushed to the run file as soon as it is full, right after the valve
-command (in the tick's slack).
+command (in the tick's slack); a paced loop spreads that write over the next
+few ticks, one dataset per tick. Events are written with the blocks.
 
 Every way out goes through :func:`_stop`: valve to centre, a last sample
 recording the centring command, the rest of the data, the stop event, the
@@ -36,6 +37,9 @@ from pservo.store.runfile import SIGNALS, RunFile
 
 #: longest stretch of run time between two writes to the file (s), design.md
 FLUSH_EVERY_S = 0.2
+#: a paced loop with ts up to this (s) writes a block in WRITE_STEPS ticks
+STEPPED_WRITE_MAX_TS = 5e-3
+WRITE_STEPS = len(SIGNALS) + 4  # the signals, the three event fields, the flush
 #: saturation events recorded at most (the count is in the summary)
 MAX_SATURATION_EVENTS = 50
 
@@ -52,6 +56,7 @@ class Progress:
     t_s: float  #: run time (s)
     duration_s: float  #: planned duration (s)
     error_m: float  #: reference - position at the last sample (m)
+    paced: bool = False  #: on the wall clock: the callback must be cheap (well under a sample time)
 
 
 @dataclass
@@ -86,7 +91,12 @@ def run_loop(
     reference = plan.reference
     centre = device.valve.centre_v
     clock = DeadlineClock(ts) if paced else VirtualClock()
-    block = max(1, int(FLUSH_EVERY_S / ts + 1e-9))
+    # A paced loop writes a block in steps, one per tick (RunFile.stage), so the
+    # block is shortened by those ticks to stay within FLUSH_EVERY_S; with a
+    # long sample time the slack holds the whole write at once.
+    stepped = paced and ts <= STEPPED_WRITE_MAX_TS
+    block = max(1, int(FLUSH_EVERY_S / ts + 1e-9) - (WRITE_STEPS if stepped else 0))
+    events: list[tuple[float, str, str]] = []  # written with the next block
     data = np.full((len(SIGNALS), n + 1), np.nan)  # +1: the final centring sample
     marks: dict[int, list[tuple[str, str]]] = {}
     for phase in plan.phases:
@@ -96,7 +106,7 @@ def run_loop(
 
     status, reason = "complete", ""
     recorded = 0  # samples in `data`
-    written = 0  # samples in the file
+    written = 0  # samples staged for the file
     saturated = 0
     sat_events = 0
     in_sat = False
@@ -108,13 +118,11 @@ def run_loop(
         if paced:
             gc.collect()
             gc.disable()  # a collection in the loop costs milliseconds
-        clock.start()
         for k in range(n):
-            late = clock.wait(k)
+            late = clock.wait(k) if k else math.nan
             t = k * ts
             if k in marks:
-                for code, text in marks[k]:
-                    runfile.event(t, code, text)
+                events.extend((t, code, text) for code, text in marks[k])
             s = device.read()
             r = reference[k]
             monitor.check(s, r, last_valve)
@@ -135,14 +143,23 @@ def run_loop(
                 saturated += 1
                 if not in_sat and sat_events < MAX_SATURATION_EVENTS:
                     sat_events += 1
-                    runfile.event(t, "saturation", f"valve command {centre + u:.3f} V saturated, sent {v:.3f} V")
+                    events.append((t, "saturation", f"valve command {centre + u:.3f} V saturated, sent {v:.3f} V"))
             in_sat = sat
-            if recorded - written >= block:
-                runfile.append(data[:, written:recorded])
+            if recorded - written >= block and not runfile.pending:
+                runfile.stage(data[:, written:recorded], events)
+                events = []
                 written = recorded
+                if not stepped:
+                    runfile.write_all()
                 if progress is not None:
-                    progress(Progress(plan.phase_at(k), recorded, n, t, plan.duration_s, r - s.position))
+                    progress(Progress(plan.phase_at(k), recorded, n, t, plan.duration_s, r - s.position, paced))
+            elif stepped and runfile.pending:
+                runfile.write_step()
             device.advance(ts)
+            if k == 0:
+                # The schedule starts after the first tick, whose first-time costs
+                # (JIT compilation, caches, the first file writes) are not the loop's.
+                clock.start()
             if stop.requested:
                 status, reason = "aborted", stop.reason
                 break
@@ -157,10 +174,10 @@ def run_loop(
     finally:
         if gc_was_enabled:
             gc.enable()
-    return _stop(plan, device, runfile, data, recorded, written, status, reason, hurry, saturated, finish)
+    return _stop(plan, device, runfile, data, recorded, written, events, status, reason, hurry, saturated, finish)
 
 
-def _stop(plan, device, runfile, data, k, written, status, reason, hurry, saturated, finish) -> LoopOutcome:
+def _stop(plan, device, runfile, data, k, written, events, status, reason, hurry, saturated, finish) -> LoopOutcome:
     """The orderly stop (module docstring); ``k`` samples recorded, ``written`` in the file."""
     centre = device.valve.centre_v
     centring_error = _centre(device)
@@ -183,8 +200,9 @@ def _stop(plan, device, runfile, data, k, written, status, reason, hurry, satura
             col[POS] = col[P1] = col[P2] = math.nan  # the device is gone
         k += 1
         outcome.samples, outcome.data = k, data[:, :k]
-        runfile.append(data[:, written:k])
-        runfile.event(t, "stop", f"{status}: {reason}" if reason else status)
+        runfile.write_all()
+        runfile.stage(data[:, written:k], [*events, (t, "stop", f"{status}: {reason}" if reason else status)])
+        runfile.write_all()
         i0, i1 = plan.test[0], min(plan.test[1], k)
         window = data[:, i0:i1] if i1 > i0 else data[:, :0]
         metrics = error_metrics(window[T], window[REF], window[POS])

@@ -10,7 +10,8 @@ Layout (schema ``pservo-run/1``)::
     /signals/position (m)
     /signals/valve    (V, absolute 0..10)
     /signals/p1, p2   (Pa, NaN where not measured)
-    /signals/lateness (s, tick start minus its deadline; NaN on a virtual clock)
+    /signals/lateness (s, tick start minus its deadline; NaN on a virtual clock,
+                      for tick 0, which anchors the schedule, and the final centring sample)
     /events/t (s), /events/code, /events/text     (phase boundaries, warnings, the stop)
     /metrics          attrs: ise, iae, itae, max_abs_error, lateness_p50,
                              lateness_p99, lateness_max, overruns
@@ -18,8 +19,9 @@ Layout (schema ``pservo-run/1``)::
 Every dataset has a ``units`` attribute.
 
 Crash safety: the file uses HDF5's default (earliest) format and is flushed
-after every block of samples and every event (the runner writes a block at
-least every 0.2 s of run time). design.md reports that such a file survived
+after every block of samples and every event (the runner completes a block at
+least every 0.2 s of run time; a paced loop writes it in steps,
+:meth:`RunFile.stage` and :meth:`RunFile.write_step`). design.md reports that such a file survived
 61 of 61 ``kill -9`` and reopens with plain h5py, whereas ``libver="latest"``
 without SWMR does not; so no ``libver`` is set here. ``status`` stays
 ``running`` until :meth:`RunFile.close`: a reader seeing ``running`` knows the
@@ -146,6 +148,7 @@ class RunFile:
         self.n_samples = 0
         self.n_events = 0
         self.closed = False
+        self._pending: list = []
 
     @classmethod
     def create(
@@ -205,34 +208,83 @@ class RunFile:
         return cls(h5, path)
 
     # writing ---------------------------------------------------------------
-    def append(self, block: np.ndarray) -> None:
-        """Append samples: ``block`` of shape (7, n), rows in :data:`SIGNALS` order.
-        Flushed to disk before returning."""
-        block = np.asarray(block, dtype=np.float64)
+    # A block is written in steps (one signal per step, then the events, then
+    # the flush) so that a paced loop can spread it over several ticks: one
+    # step costs ~50..200 us, a whole block with its flush ~0.5..1.5 ms
+    # (h5py 3.16, measured here), more than a 1 ms tick's slack.
+    @property
+    def pending(self) -> bool:
+        """A staged block is not yet fully written."""
+        return bool(self._pending)
+
+    def stage(self, block: np.ndarray, events: list[tuple[float, str, str]] = ()) -> None:
+        """Stage samples (shape (7, n), rows in :data:`SIGNALS` order) and events
+        to be written by :meth:`write_step` calls; the last step flushes."""
+        if self._pending:
+            raise RuntimeError("the previous block is still being written")
+        block = np.array(block, dtype=np.float64)  # a copy: the caller may reuse its buffer
         if block.ndim != 2 or block.shape[0] != len(SIGNALS):
             raise ValueError(f"a block has shape ({len(SIGNALS)}, n), not {block.shape}")
+        steps = []
         n = block.shape[1]
-        if n == 0:
-            return
-        signals = self._h5["signals"]
-        end = self.n_samples + n
-        for row, name in enumerate(SIGNAL_NAMES):
-            ds = signals[name]
-            ds.resize((end,))
-            ds[self.n_samples : end] = block[row]
-        self.n_samples = end
-        self._h5.flush()
+        if n:
+            end = self.n_samples + n
+            steps += [("signal", name, block[row], end) for row, name in enumerate(SIGNAL_NAMES)]
+        if events:
+            events = list(events)
+            start = self.n_events
+            self.n_events += len(events)
+            steps += [("events", index, start, events) for index in range(3)]
+        if steps:
+            steps.append(("flush", n))
+        self._pending = steps
+
+    def write_step(self) -> bool:
+        """Write one staged step; True when nothing is left to write."""
+        if not self._pending:
+            return True
+        step = self._pending.pop(0)
+        if step[0] == "signal":
+            _, name, values, end = step
+            # h5py's low-level calls: a third of the cost of ds.resize + ds[a:b] = v
+            dsid = self._h5["signals"][name].id
+            dsid.set_extent((end,))
+            file_space = dsid.get_space()
+            file_space.select_hyperslab((end - values.size,), (values.size,))
+            dsid.write(h5py.h5s.create_simple((values.size,)), file_space, values)
+        elif step[0] == "events":
+            _, index, start, events = step
+            self._write_event_field(index, start, events)
+        else:
+            self.n_samples += step[1]
+            self._h5.flush()
+        return not self._pending
+
+    def write_all(self) -> None:
+        """Finish the staged block."""
+        while not self.write_step():
+            pass
+
+    def append(self, block: np.ndarray) -> None:
+        """Append samples (shape (7, n), rows in :data:`SIGNALS` order) and flush."""
+        self.write_all()
+        self.stage(block)
+        self.write_all()
 
     def event(self, t: float, code: str, text: str = "") -> None:
-        """Record an event at run time ``t`` (s): ``code`` a short word, ``text`` free."""
-        events = self._h5["events"]
-        end = self.n_events + 1
-        for name, value in (("t", float(t)), ("code", str(code)), ("text", str(text))):
-            ds = events[name]
-            ds.resize((end,))
-            ds[end - 1] = value
-        self.n_events = end
+        """Record an event at run time ``t`` (s) now and flush: ``code`` a short word, ``text`` free."""
+        self.write_all()
+        start = self.n_events
+        self.n_events += 1
+        for index in range(3):
+            self._write_event_field(index, start, [(t, code, text)])
         self._h5.flush()
+
+    def _write_event_field(self, index: int, start: int, events: list[tuple[float, str, str]]) -> None:
+        ds = self._h5["events"][("t", "code", "text")[index]]
+        end = start + len(events)
+        ds.resize((end,))
+        ds[start:end] = [float(e[0]) for e in events] if index == 0 else [str(e[index]) for e in events]
 
     def set_attrs(self, **attrs) -> None:
         """Set root attributes (dicts and lists as JSON)."""
@@ -255,6 +307,7 @@ class RunFile:
         if status not in STATUSES[1:]:
             raise ValueError(f"final status must be one of {STATUSES[1:]}, not {status!r}")
         try:
+            self.write_all()
             self._h5.attrs["status"] = status
             self._h5.attrs["reason"] = reason
             self._h5.attrs["finished"] = iso_utc(utc_now())

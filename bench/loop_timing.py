@@ -1,0 +1,128 @@
+"""Loop timing against the wall clock: a 1 kHz tracking run (default 60 s)
+with the CAN rig emulator (`pservo emulate`, python-can udp_multicast) in a
+second process, the loop paced by the runner's deadline clock.
+
+Prints the lateness (tick start minus its deadline) median, p99 and max, and
+the overruns (ticks that started after the next deadline). Goal (issue 5):
+p99 <= 100 us and no overrun on this 2-core machine.
+
+    .venv/bin/python bench/loop_timing.py                 # 60 s over CAN
+    .venv/bin/python bench/loop_timing.py --duration 5    # a quick look
+    .venv/bin/python bench/loop_timing.py --device sim    # sim paced (--realtime), no CAN
+    .venv/bin/python bench/loop_timing.py --fifo          # both processes SCHED_FIFO (needs root/CAP_SYS_NICE)
+
+On a machine shared with other work, the kernel's fair scheduler preempts the
+loop for a few ms at a time; SCHED_FIFO (what a real rig's PC would use)
+removes that. The table says which policy ran.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from pservo.runner import run_track  # noqa: E402
+from pservo.runner.clock import DeadlineClock  # noqa: E402
+from pservo.store.runfile import open_run  # noqa: E402
+
+CAN_RIG = ROOT / "calibrations" / "laski" / "rig-can-dbc.toml"
+
+
+def _fifo(pid: int, priority: int) -> bool:
+    try:
+        os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(priority))
+        return True
+    except (PermissionError, OSError, AttributeError):
+        return False
+
+
+def _empty_loop_lateness(seconds: float, ts: float) -> np.ndarray:
+    """The machine's floor: the same deadline clock with no work in the ticks."""
+    clock = DeadlineClock(ts)
+    clock.start()
+    n = int(seconds / ts)
+    return np.array([clock.wait(k) for k in range(1, n + 1)])
+
+
+def _start_emulator(duration_s: float, fifo: bool) -> tuple[subprocess.Popen, bool]:
+    cmd = [sys.executable, "-m", "pservo", "-q", "--seed", "1", "emulate", "--rig", str(CAN_RIG),
+           "--duration", f"{duration_s:g}"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    line = proc.stdout.readline()  # "emulating ... ; Ctrl-C to stop" once the bus is open
+    if not line.startswith("emulating"):
+        proc.kill()
+        raise SystemExit(f"the emulator did not start: {line}{proc.stderr.read()}")
+    return proc, fifo and _fifo(proc.pid, 50)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=60.0, help="test duration (s), default 60")
+    ap.add_argument("--ts", type=float, default=1e-3, help="sample time (s), default 1 ms")
+    ap.add_argument("--device", choices=["can", "sim"], default="can")
+    ap.add_argument("--fifo", action="store_true", help="SCHED_FIFO for the loop (and the emulator)")
+    args = ap.parse_args()
+
+    emulator, emu_fifo = None, False
+    loop_fifo = args.fifo and _fifo(0, 60)
+    floor = _empty_loop_lateness(3.0, args.ts)
+    try:
+        if args.device == "can":
+            emulator, emu_fifo = _start_emulator(args.duration + 30.0, args.fifo)
+            time.sleep(0.5)
+        with tempfile.TemporaryDirectory() as runs:
+            t0 = time.perf_counter()
+            result = run_track("sine", "4", amplitude=0.1, offset=0.3, frequency=0.5, duration=args.duration,
+                               ts=args.ts, device=args.device, rig_path=CAN_RIG if args.device == "can" else None,
+                               runs_dir=runs, seed=1, realtime=True)
+            wall = time.perf_counter() - t0
+            rec = open_run(result.path)
+    finally:
+        if emulator is not None:
+            emulator.terminate()
+            try:
+                emulator.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                emulator.kill()
+
+    late = rec.signals["lateness"]
+    late = late[np.isfinite(late)]
+    m = result.metrics
+    us = 1e6
+    rows = [
+        ("device", f"{args.device}" + (" (emulator in a 2nd process, udp_multicast)" if args.device == "can" else " --realtime")),
+        ("scheduling", f"loop {'SCHED_FIFO' if loop_fifo else 'SCHED_OTHER'}"
+                       + (f", emulator {'SCHED_FIFO' if emu_fifo else 'SCHED_OTHER'}" if args.device == "can" else "")),
+        ("run status", f"{result.status} {result.reason}".strip()),
+        ("sample time", f"{args.ts * 1e3:g} ms"),
+        ("paced ticks", f"{late.size}  (run {result.summary['duration_s']:.1f} s, wall {wall:.1f} s)"),
+        ("lateness median", f"{m['lateness_p50'] * us:8.1f} us"),
+        ("lateness p99", f"{m['lateness_p99'] * us:8.1f} us   (goal <= 100 us)"),
+        ("lateness p99.9", f"{np.percentile(late, 99.9) * us:8.1f} us"),
+        ("lateness max", f"{m['lateness_max'] * us:8.1f} us"),
+        ("ticks later than 100 us", f"{int(np.count_nonzero(late > 100e-6))}"),
+        ("overruns (>= 1 sample late)", f"{m['overruns']}   (goal 0)"),
+        ("tracking ISE (P loop 4 V/m)", f"{m['ise']:.3g} m^2 s"),
+        ("empty loop, 3 s before: p99/max", f"{np.percentile(floor, 99) * us:.1f} / {floor.max() * us:.1f} us, "
+                                            f"{int(np.count_nonzero(floor >= args.ts))} overruns (the machine's floor)"),
+        ("load average (1 min) at the end", f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} cores"),
+    ]
+    width = max(len(k) for k, _ in rows)
+    print(f"{'quantity':<{width}}  value")
+    print(f"{'-' * width}  {'-' * 40}")
+    for key, value in rows:
+        print(f"{key:<{width}}  {value}")
+
+
+if __name__ == "__main__":
+    main()
