@@ -16,7 +16,7 @@ from pservo.devices.can.layout import make_layout
 from pservo.errors import BadInput, DeviceError
 from pservo.paths import calibration
 from pservo.store.rigfile import load_rig
-from test_can_support import can_rig
+from test_can_support import can_rig, no_emulator_threads_left  # noqa: F401 (fixture)
 
 
 def with_can(rig, **changes):

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from pservo.devices.sim import SimDevice, params_from_section
-from test_can_support import RampPlant, can_rig, served, wait_until
+from test_can_support import RampPlant, can_rig, no_emulator_threads_left, served, wait_until  # noqa: F401 (fixture)
 
 KP = 4.0  # V/m: the paper's identification loop
 CENTRE = 5.0

@@ -10,7 +10,7 @@ import pytest
 from pservo.devices.can import Faults
 from pservo.runner import run_track
 from pservo.store.runfile import open_run
-from test_can_support import RampPlant, can_rig, served, wait_until
+from test_can_support import RampPlant, can_rig, no_emulator_threads_left, served, wait_until  # noqa: F401 (fixture)
 
 CENTRE = 5.0
 

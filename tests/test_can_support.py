@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import copy
 import math
+import threading
 import time
 import uuid
 from contextlib import contextmanager
@@ -68,6 +69,15 @@ def served(rig, plant: Device | None = None, faults: Faults | None = None, seed:
         emulator.stop()
         if emulator.error is not None:
             raise emulator.error
+
+
+@pytest.fixture(autouse=True)
+def no_emulator_threads_left():
+    """Every test that starts an emulator thread must have joined it by its end.
+    (Autouse here; the CAN test modules import it to apply it to theirs.)"""
+    yield
+    alive = [t.name for t in threading.enumerate() if t.name == "pservo-emulator"]
+    assert not alive, f"emulator threads still running: {alive}"
 
 
 def wait_until(predicate, timeout_s: float = 2.0) -> bool:

@@ -11,7 +11,7 @@ import pytest
 
 from pservo.devices.can import Faults
 from pservo.errors import BadInput, DeviceError
-from test_can_support import RampPlant, can_rig, served, wait_until
+from test_can_support import RampPlant, can_rig, no_emulator_threads_left, served, wait_until  # noqa: F401 (fixture)
 
 CENTRE = 5.0
 TS = 0.001
