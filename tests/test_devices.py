@@ -147,3 +147,23 @@ def test_a_closed_loop_model_is_not_a_plant():
     # G(s) maps the set point (m) to the position: the model device refuses it
     with pytest.raises(BadInput, match=r"reference \(m\).*valve volts"):
         open_device("model:G")
+
+
+@pytest.mark.parametrize("rig_name, set_name", [("laski/rig-sim.toml", "laski"), ("laski/rig-sim-datasheet.toml", "datasheet")])
+def test_shipped_rig_files_list_every_parameter_of_their_set(rig_name, set_name):
+    from dataclasses import fields
+
+    from pservo.devices.sim.params import DEVICE_KEYS, SimParams
+    from pservo.store.rigfile import load_rig
+
+    section = load_rig(calibration(rig_name)).section("sim")
+    names = {f.name for f in fields(SimParams)} - {"name"}
+    assert set(section) == names | DEVICE_KEYS
+    dev = open_device("sim", calibration(rig_name), seed=0)
+    assert dev.params.name == set_name and dev.params.overrides() == {}
+    assert dev.describe()["overrides"] == {}
+
+
+def test_overrides_are_recorded(tmp_path):
+    dev = open_device("sim", _rig(tmp_path, "mass_kg = 3.5"), seed=0)
+    assert dev.describe()["overrides"] == {"mass_kg": 3.5}

@@ -132,6 +132,7 @@ class SimDevice(Device):
             "kind": self.kind,
             "parameter_set": self.params.name,
             "parameters": self.params.to_dict(),
+            "overrides": self.params.overrides(),
             "seed": self.seed,
             "initial_position_m": self.initial_position_m,
             "cold_state": self.cold_state,

@@ -79,6 +79,15 @@ class SimParams:
     def to_dict(self) -> dict:
         return asdict(self)
 
+    def overrides(self) -> dict:
+        """The parameters that differ from the shipped set named ``name`` (all
+        of them, if there is no such set)."""
+        base = PARAMETER_SETS.get(self.name)
+        mine = self.to_dict()
+        if base is None:
+            return {k: v for k, v in mine.items() if k != "name"}
+        return {k: v for k, v in mine.items() if k != "name" and v != getattr(base, k)}
+
 
 #: The shipped parameter sets.
 PARAMETER_SETS: dict[str, SimParams] = {
