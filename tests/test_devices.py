@@ -167,3 +167,10 @@ def test_shipped_rig_files_list_every_parameter_of_their_set(rig_name, set_name)
 def test_overrides_are_recorded(tmp_path):
     dev = open_device("sim", _rig(tmp_path, "mass_kg = 3.5"), seed=0)
     assert dev.describe()["overrides"] == {"mass_kg": 3.5}
+
+
+@pytest.mark.parametrize("spec", ["sim", "model:H"])
+@pytest.mark.parametrize("seed", [-1, 1.5, "7"])
+def test_bad_seeds_are_bad_input(spec, seed):
+    with pytest.raises(BadInput, match="seed"):
+        open_device(spec, seed=seed)

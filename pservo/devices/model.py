@@ -175,6 +175,8 @@ class ModelDevice(Device):
         self.noise_m = float(noise_m)
         if seed is None:
             seed = int(np.random.SeedSequence().entropy % (2**63))
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise BadInput(f"model device: the seed must be a non-negative integer, not {seed!r}")
         self.seed = int(seed)
         self._rng = np.random.default_rng(self.seed)
         self._pacer = WallClockPacer() if realtime else None

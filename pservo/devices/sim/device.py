@@ -55,6 +55,8 @@ class SimDevice(Device):
             raise BadInput(f"sim: cold_state must be within 0..1, not {cold_state!r}")
         if seed is None:
             seed = int(np.random.SeedSequence().entropy % (2**63))
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise BadInput(f"sim: the seed must be a non-negative integer, not {seed!r}")
         self.seed = int(seed)
         self.initial_position_m = float(initial_position_m)
         self.cold_state = float(cold_state)
