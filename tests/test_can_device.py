@@ -11,6 +11,9 @@ import can
 import numpy as np
 import pytest
 
+from pservo.devices.can import parse_can_section
+from pservo.devices.can.layout import make_layout
+from pservo.devices.check import check_device
 from pservo.devices.sim import SimDevice, params_from_section
 from test_can_support import RampPlant, can_rig, no_emulator_threads_left, served, wait_until  # noqa: F401 (fixture)
 
@@ -117,3 +120,25 @@ def test_sample_quantisation_matches_the_layout():
             expected = round(x0 / POSITION_LSB[layout]) * POSITION_LSB[layout]
             assert device.read().position == pytest.approx(expected, abs=1e-12)
             assert math.isclose(device.read().p2, 3e5, abs_tol=16.0)  # half a count: 10 Pa (dbc), 15.6 Pa (canopen)
+
+
+@pytest.mark.parametrize("mode", ["lockstep", "free"])
+def test_check_commands_nothing_but_centre(mode):
+    rig = can_rig("canopen", mode)
+    listener = can.Bus(interface="virtual", channel=rig.raw["can"]["channel"])
+    try:
+        plant = RampPlant(x0=0.3)
+        with served(rig, plant=plant) as (emulator, device):
+            report = check_device(device, duration_s=0.1, period_s=0.01)
+        layout = make_layout(parse_can_section(rig.raw, rig.path))
+        commands = []
+        while (msg := listener.recv(0.01)) is not None:
+            got = layout.classify(msg)
+            if got is not None and got.kind == "command":
+                commands.append(got.valve_v)
+    finally:
+        listener.shutdown()
+    assert len(commands) >= 10 and commands == [pytest.approx(CENTRE)] * len(commands)
+    assert plant.read().position == 0.3  # nothing moved
+    assert report.position_m[1] == pytest.approx(0.3, abs=1e-5)
+    assert report.valve_v == CENTRE and report.age_max_s < 0.05

@@ -157,3 +157,18 @@ def test_bus_off_in_free_mode_raises_at_the_next_read():
         with pytest.raises(DeviceError, match="bus-off"):
             device.command(6.0)  # refused: the bus failed, only centre is still tried
     assert emulator.valve_v == CENTRE
+
+
+def test_open_retries_the_start_request_past_dropped_answers():
+    rig = can_rig("dbc", "lockstep", open_timeout_s=2.0)
+    # seed 3: numpy's first draws are 0.086, 0.237, 0.801: two answers dropped, the third sent
+    with served(rig, plant=RampPlant(), faults=Faults(drop_fraction=0.5), seed=3) as (emulator, device):
+        assert emulator.stats["starts"] >= 3 and emulator.stats["dropped"] >= 2
+        assert device.read().position == pytest.approx(0.3, abs=2e-5)
+
+
+def test_open_fails_with_one_line_when_every_answer_is_dropped():
+    rig = can_rig("canopen", "lockstep", open_timeout_s=0.15)
+    with pytest.raises(DeviceError, match="no sensor frame"):
+        with served(rig, plant=RampPlant(), faults=Faults(drop_fraction=1.0)):
+            pass
