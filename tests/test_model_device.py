@@ -126,13 +126,13 @@ def test_fractional_model_step_matches_talbot_inversion():
     mpmath = pytest.importorskip("mpmath")
     text = "2.317/(s*(0.00208*s^1.717+0.02287*s^0.978+1))"  # the paper's H_FO(s)
     dev = ModelDevice(parse(text), seed=0, initial_position_m=0.0)
-    got = _device_run(dev, [1.0] * 200)  # a held 1 V step from t = 0: y_n = g(n ts)
+    got = _device_run(dev, [1.0] * 2100)  # a held 1 V step from t = 0: y_n = g(n ts); past two doublings
     mpmath.mp.dps = 30
 
     def g(t):
         return float(mpmath.invertlaplace(lambda s: 2.317 / (s * s * (0.00208 * s**1.717 + 0.02287 * s**0.978 + 1)), t, method="talbot"))
 
-    for n in (5, 20, 50, 100, 200):
+    for n in (5, 20, 50, 100, 200, 1500, 2100):
         assert got[n - 1] == pytest.approx(g(n * TS), rel=1e-6, abs=1e-9)
     assert math.isfinite(got[-1])
 
