@@ -39,8 +39,12 @@ def _wait_for_file(runs: Path, proc: subprocess.Popen, timeout=30.0) -> Path:
     pytest.fail("no run file appeared")
 
 
-def _started(h5) -> float:
-    return dt.datetime.fromisoformat(h5.attrs["started"].replace("Z", "+00:00")).timestamp()
+def _origin(h5) -> float:
+    """Wall time (s since the epoch) of run time 0, and its ISO form agrees."""
+    origin = float(h5.attrs["clock_origin_unix"])
+    iso = dt.datetime.fromisoformat(h5.attrs["clock_origin"].replace("Z", "+00:00")).timestamp()
+    assert abs(iso - origin) < 1e-3
+    return origin
 
 
 def test_sigkill_leaves_a_readable_interrupted_file(tmp_path):
@@ -54,11 +58,13 @@ def test_sigkill_leaves_a_readable_interrupted_file(tmp_path):
     with h5py.File(path, "r") as h5:  # plain h5py
         assert h5.attrs["status"] == "running"
         t = h5["signals/t"][:]
+        late = h5["signals/lateness"][:]
         lengths = {h5["signals"][name].shape[0] for name in h5["signals"]}
-        run_time_at_kill = killed_at - _started(h5)
+        run_time_at_kill = killed_at - _origin(h5)
     assert lengths == {t.size}
-    # The loop's t = 0 is a few ms after the file's `started`; the data reach to within 0.2 s of the kill.
-    assert run_time_at_kill - 0.2 - 0.05 <= t[-1] <= run_time_at_kill
+    # The data reach to within 0.2 s of the kill: the last sample on disk was taken (at its
+    # deadline t plus its lateness) at most 0.2 s before the kill (+ 30 ms for delivering the signal).
+    assert run_time_at_kill - 0.2 - 0.03 <= t[-1] + late[-1] <= run_time_at_kill
     rec = open_run(path)
     assert rec.interrupted and rec.status_text == "interrupted"
 

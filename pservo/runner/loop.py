@@ -19,8 +19,10 @@ closes the file.
 
 from __future__ import annotations
 
+import datetime
 import gc
 import math
+import time
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -33,7 +35,7 @@ from pservo.protocols.plans import Plan
 from pservo.runner.clock import DeadlineClock, VirtualClock
 from pservo.runner.safety import SafetyMonitor, SafetyStop
 from pservo.runner.stopping import HurryStop, StopRequest
-from pservo.store.runfile import SIGNALS, RunFile
+from pservo.store.runfile import SIGNALS, RunFile, iso_utc
 
 #: longest stretch of run time between two writes to the file (s), design.md
 FLUSH_EVERY_S = 0.2
@@ -160,6 +162,10 @@ def run_loop(
                 # The schedule starts after the first tick, whose first-time costs
                 # (JIT compilation, caches, the first file writes) are not the loop's.
                 clock.start()
+                if paced:  # run time t is wall time clock_origin_unix + t (s since the epoch)
+                    origin = time.time()
+                    runfile.set_attrs(clock_origin_unix=origin, clock_origin=iso_utc(
+                        datetime.datetime.fromtimestamp(origin, datetime.timezone.utc)))
             if stop.requested:
                 status, reason = "aborted", stop.reason
                 break

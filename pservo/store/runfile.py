@@ -4,7 +4,12 @@ Layout (schema ``pservo-run/1``)::
 
     /                 attrs: schema, pservo_version, kind, status, reason,
                              started, finished (ISO 8601 UTC), seed, command_line,
-                             device, rig, protocol, controller (JSON strings)
+                             device, rig, protocol, controller (JSON strings);
+                             from the runner also ts (s), test_window_s and
+                             test_window_samples (JSON [start, stop)), kind-specific
+                             ones (steps, dft, final_errors_m, ref) and, on a paced
+                             loop, clock_origin_unix / clock_origin: the wall time of
+                             run time 0
     /signals/t        (s)    equal-length 1-D float64, chunked, resizable
     /signals/reference (m)
     /signals/position (m)
