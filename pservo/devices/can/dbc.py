@@ -106,7 +106,9 @@ class DbcLayout(Layout):
             lo, hi = self._ranges[(msg.name, s.name)]
             value = values.get(s.name, s.initial if s.initial is not None else 0)
             data[s.name] = min(hi, max(lo, value))
-        return msg.encode(data, scaling=True, strict=True)
+        # every signal is given and clamped to its range above, so cantools' strict
+        # checks (which double the cost of an encode) can be left out
+        return msg.encode(data, scaling=True, strict=False)
 
     def _decode(self, msg, data: bytes) -> dict:
         return msg.decode(data, decode_choices=False, scaling=True)

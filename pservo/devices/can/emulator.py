@@ -219,7 +219,9 @@ class Emulator:
                 if now >= next_tick:  # too far behind: drop that time rather than spiral
                     self.stats["overruns"] += 1
                     next_tick = now + self._ts
-            wake = min(end, next_heartbeat, self._last_command + self.config.command_timeout_s if self.valve_v != self.rig.valve.centre_v else math.inf)
+            wake = min(end, next_heartbeat)
+            if self.valve_v != self.rig.valve.centre_v:  # the command timeout may come due
+                wake = min(wake, self._last_command + self.config.command_timeout_s)
             if not self.config.lockstep:
                 wake = min(wake, next_tick)
             if self._pending:
