@@ -63,7 +63,6 @@ class SimDevice(Device):
         self._par = kernel.pack_params(self.params)
         self._st = kernel.pack_state(ref.initial_state(self.params, self.initial_position_m, self.cold_state))
         self._u = 0.0  # normalised valve input held now
-        self._valve_v = self.valve.centre_v
         self._write(self.valve.centre_v)
         self._rng = np.random.default_rng(self.seed)
         self._noise: list[float] = []
@@ -72,6 +71,9 @@ class SimDevice(Device):
         self._quantum = self.params.sensor_quantum_m
         self._dt_s = None
         self._nsub, self._h = 0, 0.0
+        # device time = _t_base + _ticks * _dt_s: exact multiples of the sample
+        # time instead of a sum of sub-steps that drifts by ~1e-12 s
+        self._t_base, self._ticks = 0.0, 0
         st = self._st
         self._x, self._t, self._p1, self._p2 = (float(st[i]) for i in (kernel.X, kernel.T, kernel.P1, kernel.P2))
         self._sense()
@@ -85,7 +87,7 @@ class SimDevice(Device):
     @property
     def t(self) -> float:
         """Simulated time (s)."""
-        return float(self._st[kernel.T])
+        return self._t
 
     # Device hooks ------------------------------------------------------------
     def _read(self) -> Sample:
@@ -94,7 +96,6 @@ class SimDevice(Device):
         return self._sample
 
     def _write(self, valve_v: float) -> None:
-        self._valve_v = valve_v
         p = self.params
         self._u = min(1.0, max(-1.0, (valve_v - p.valve_centre_v) / p.valve_span_v))
 
@@ -102,16 +103,20 @@ class SimDevice(Device):
         if dt_s != self._dt_s:  # the sub-step split, cached: the runner repeats one dt
             if not dt_s > 0.0 or not math.isfinite(dt_s):
                 raise BadInput(f"sim: advance needs a positive time step, not {dt_s!r} s")
-            self._dt_s = dt_s
+            if self._dt_s is not None:
+                self._t_base += self._ticks * self._dt_s
+            self._dt_s, self._ticks = dt_s, 0
             self._nsub, self._h = ref.substeps(dt_s, self.params.substep_s)
         if self.implementation == "fast":
-            self._x, self._t, self._p1, self._p2 = kernel.advance(self._st, self._par, self._u, self._nsub, self._h)
+            self._x, _, self._p1, self._p2 = kernel.advance(self._st, self._par, self._u, self._nsub, self._h)
         else:
             st = kernel.unpack_state(self._st)
             for _ in range(self._nsub):
                 ref.substep(st, self.params, self._u, self._h)
             self._st = kernel.pack_state(st)
-            self._x, self._t, self._p1, self._p2 = st.x, st.t, st.p1, st.p2
+            self._x, self._p1, self._p2 = st.x, st.p1, st.p2
+        self._ticks += 1
+        self._t = self._st[kernel.T] = self._t_base + self._ticks * dt_s
         self._sense()
         if self._pacer is not None:
             self._pacer.wait_until(self._t)
