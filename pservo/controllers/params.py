@@ -11,7 +11,8 @@ File keys: ``type``, ``kp``, ``ki``, ``kd``, ``lam``, ``mu`` (``terms = [[k, a],
 valve centre, default -5..+5: the whole valve range), ``derivative_on``
 (``"error"``, the paper's and the default, or ``"measurement"``),
 ``description``, and ``[implementation]``: ``method``, ``w_low``, ``w_high``
-(rad/s), ``order`` (states per fractional operator), ``derivative_filter``
+(rad/s), ``order`` (states per fractional operator; for ``fit`` at most,
+fewer where ``tolerance_db`` / ``tolerance_deg`` are already met), ``derivative_filter``
 (rad/s, 0 = none), ``high_gain_cap`` (fit method) and ``memory`` (samples,
 Grunwald-Letnikov). See :mod:`pservo.controllers.realise` for the methods and
 the defaults, chosen by measurement.
@@ -44,7 +45,9 @@ class Implementation:
     method: str = "fit"
     w_low: float = 0.1  #: rad/s, bottom of the band where s^a is matched
     w_high: float = 300.0  #: rad/s, top of that band (must be under pi/ts)
-    order: int = 8  #: states per fractional operator (fit, Oustaloup) or N-pairs
+    order: int = 8  #: states per fractional operator (fit: at most; Oustaloup: zero/pole pairs)
+    tolerance_db: float = 0.02  #: fit: the fewest states whose error on the band is within this (dB)...
+    tolerance_deg: float = 0.2  #: ...and this (deg); none within: ``order`` states
     derivative_filter: float = 0.0  #: rad/s, first-order roll-off of derivative terms; 0 = none
     high_gain_cap: float = 4.0  #: fit: max |H| / |(jw)^a| above the band, up to Nyquist
     memory: int = 1000  #: Grunwald-Letnikov: samples of memory (0 = full, growing: bench only)
@@ -55,10 +58,12 @@ class Implementation:
             raise BadInput(
                 f"unknown implementation method {self.method!r} for a {kind} controller (known: {', '.join(allowed)})"
             )
-        for name in ("w_low", "w_high", "derivative_filter", "high_gain_cap"):
+        for name in ("w_low", "w_high", "derivative_filter", "high_gain_cap", "tolerance_db", "tolerance_deg"):
             value = getattr(self, name)
             if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
                 raise BadInput(f"implementation {name} must be a finite number, got {value!r}")
+        if self.tolerance_db < 0 or self.tolerance_deg < 0:
+            raise BadInput("implementation tolerances must be >= 0 (0: always use order states)")
         if kind != "pid":
             if not (0 < self.w_low < self.w_high):
                 raise BadInput(f"implementation band must satisfy 0 < w_low < w_high, got [{self.w_low}, {self.w_high}] rad/s")
@@ -189,7 +194,7 @@ class ControllerParams:
         if bad:
             raise BadInput(f"{source}: unknown [implementation] key(s) {', '.join(bad)}")
         impl_values = dict(impl_data)
-        for name in ("w_low", "w_high", "derivative_filter", "high_gain_cap"):
+        for name in ("w_low", "w_high", "derivative_filter", "high_gain_cap", "tolerance_db", "tolerance_deg"):
             if isinstance(impl_values.get(name), int) and not isinstance(impl_values.get(name), bool):
                 impl_values[name] = float(impl_values[name])
         impl = replace(base_impl, **impl_values)

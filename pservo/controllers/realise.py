@@ -8,8 +8,9 @@ form with ``memory = 0`` (full memory, for comparison only).
 
 Methods (``[implementation] method``):
 
-* ``fit`` (default for fopid): a direct discrete design, n = ``order`` real
-  zero/pole pairs fitted by least squares to (jw)^a at z = e^{jw ts} over
+* ``fit`` (default for fopid): a direct discrete design, n real zero/pole
+  pairs (the fewest, at most ``order``, whose error on the band is within
+  ``tolerance_db`` / ``tolerance_deg``) fitted by least squares to (jw)^a at z = e^{jw ts} over
   [w_low, w_high] (:func:`pservo.fractional.approx.fit_power`), the gain above
   the band capped at ``high_gain_cap`` times |(jw)^a| up to Nyquist. For
   a <= -1 a trapezoidal accumulator (exact Tustin integral) carries the -1.
@@ -111,6 +112,27 @@ def _rolloff(ts: float, w_f: float, differentiate: bool) -> RationalApprox:
     return tustin(cont, ts, top)
 
 
+def _fewest_states_fit(a: float, ts: float, impl: Implementation) -> RationalApprox:
+    """The fit with the fewest states (at most ``order``) within the tolerances,
+    searched downwards from ``order`` while the next smaller still meets them."""
+
+    def fit(n):
+        return fit_power(a, impl.w_low, impl.w_high, n, ts, high_gain_cap=impl.high_gain_cap)
+
+    def within(f):
+        return f.max_mag_db <= impl.tolerance_db and f.max_phase_deg <= impl.tolerance_deg
+
+    best = fit(impl.order)
+    if not within(best):
+        return best
+    for n in range(impl.order - 1, 0, -1):
+        smaller = fit(n)
+        if not within(smaller):
+            break
+        best = smaller
+    return best
+
+
 def _combine(parts: list[RationalApprox], ts: float, a: float, w_low: float, w_high: float, method: str) -> RationalApprox:
     e = np.concatenate([p.one_minus_zeros for p in parts])
     c = np.concatenate([p.one_minus_poles for p in parts])
@@ -146,7 +168,7 @@ def design_operator(a: float, ts: float, impl: Implementation) -> OperatorDesign
             parts.append(_rolloff(ts, w_f if w_f > 0 else 1000.0, differentiate=True))
     elif rest != 0.0:
         if method == "fit":
-            parts.append(fit_power(rest, impl.w_low, impl.w_high, impl.order, ts, high_gain_cap=impl.high_gain_cap))
+            parts.append(_fewest_states_fit(rest, ts, impl))
             if rest > 0 and w_f > 0:
                 parts.append(_rolloff(ts, w_f, differentiate=False))
         else:
@@ -176,58 +198,71 @@ def _prefix_sums(w: tuple[float, ...]) -> tuple[float, ...]:
 
 
 class OperatorState:
-    """The running states of one operator; ``step`` computes, ``commit`` accepts."""
+    """The running states of one operator.
 
-    __slots__ = ("design", "k", "r", "c", "n", "v", "v_new", "acc", "acc_new", "xprev", "xprev_new", "hist", "w", "wsum", "y")
+    Sections: ``v`` holds the n section states, then (with an accumulator) the
+    accumulator and the previous accumulator input; its identity never changes
+    (the controller's fast path binds it). :meth:`advance` runs one sample in
+    place. Grunwald-Letnikov: ``hist`` holds past inputs, most recent first;
+    :meth:`step` computes without changing anything and :meth:`commit` accepts.
+    """
+
+    __slots__ = ("design", "k", "r", "c", "n", "v", "half_ts", "hist", "w", "wsum", "y")
 
     def __init__(self, design: OperatorDesign, k: float):
         self.design = design
         self.k = k * design.gain if design.kind == "sections" else k
         self.r, self.c = design.r, design.c
         self.n = len(design.r)
+        self.half_ts = design.ts * 0.5 if design.integrator else None
         self.w = design.gl_weights
         self.wsum = _prefix_sums(self.w)
+        self.v = [0.0] * (self.n + (2 if design.integrator else 0))
         self.reset()
 
     def reset(self) -> None:
-        self.v = [0.0] * self.n
-        self.v_new = [0.0] * self.n
-        self.acc = self.acc_new = 0.0
-        self.xprev = self.xprev_new = 0.0
-        self.hist = []  # GL: most recent input first
+        self.v[:] = [0.0] * len(self.v)
+        self.hist = []
         self.y = 0.0
 
-    def step(self, x: float) -> float:
-        """Output for input x (the new states are kept aside until :meth:`commit`)."""
+    def advance(self, x: float) -> float:
+        """One sample, states updated: the output for input x."""
         if self.design.kind == "gl":
-            self.xprev_new = x
+            y = self.step(x)
+            self.commit(x)
+            return y
+        v, r, c = self.v, self.r, self.c
+        for i in range(self.n):
+            vi = v[i]
+            y = x + r[i] * vi
+            v[i] = vi + c[i] * (x - vi)
+            x = y
+        if self.half_ts is not None:  # trapezoidal accumulator: acc + ts/2 (x + x_prev)
+            n = self.n
+            acc = v[n] + self.half_ts * (x + v[n + 1])
+            v[n + 1] = x
+            v[n] = x = acc
+        return self.k * x
+
+    def step(self, x: float) -> float:
+        """The output for input x, nothing changed."""
+        if self.design.kind == "gl":
             hist = self.hist
             if self.design.full_memory and len(hist) + 1 > len(self.w):
                 self._extend_weights(len(hist) + 1)
             # sum_j w_j x_{n-j} = x_n sum_{j<=m} w_j + sum_{j>=1} w_j (x_{n-j} - x_n):
             # the big weights of ts^-a cancel in the differences, not in the sum
             return self.k * (x * self.wsum[len(hist)] + sum(map(mul, islice(self.w, 1, None), map(sub, hist, repeat(x)))))
-        v, vn, r, c = self.v, self.v_new, self.r, self.c
-        for i in range(self.n):
-            vi = v[i]
-            y = x + r[i] * vi
-            vn[i] = vi + c[i] * (x - vi)
-            x = y
-        if self.design.integrator:
-            self.acc_new = self.acc + (self.design.ts * 0.5) * (x + self.xprev)
-            self.xprev_new = x
-            x = self.acc_new
-        return self.k * x
+        saved = self.v[:]
+        y = self.advance(x)
+        self.v[:] = saved
+        return y
 
-    def commit(self, y: float) -> None:
-        self.y = y
-        if self.design.kind == "gl":
-            self.hist.insert(0, self.xprev_new)
-            if not self.design.full_memory and len(self.hist) >= len(self.w):
-                self.hist.pop()
-            return
-        self.v, self.v_new = self.v_new, self.v
-        self.acc, self.xprev = self.acc_new, self.xprev_new
+    def commit(self, x: float) -> None:
+        """GL: accept input x into the history."""
+        self.hist.insert(0, x)
+        if not self.design.full_memory and len(self.hist) >= len(self.w):
+            self.hist.pop()
 
     def _extend_weights(self, length: int) -> None:
         a = self.design.a
@@ -261,7 +296,7 @@ class OperatorState:
         accumulator, the accumulator takes the mismatch; Grunwald-Letnikov: a
         constant past input chosen the same way.
         """
-        if self.design.integrator or self.n == 0 and self.design.kind == "sections":
+        if self.design.integrator or (self.n == 0 and self.design.kind == "sections"):
             self.preload(x_in, y_target)
             return
         if self.design.kind == "gl":
@@ -298,8 +333,8 @@ class OperatorState:
             x = x * (1.0 + self.r[i])
         if self.design.integrator:
             target = (y0 if y0 is not None else 0.0) / self.k
-            self.xprev = x
-            self.acc = target - self.design.ts * x  # the next step adds ts/2 (x + x)
+            self.v[self.n + 1] = x
+            self.v[self.n] = target - self.design.ts * x  # the next step adds ts/2 (x + x)
             self.y = y0 if y0 is not None else 0.0
         else:
             self.y = self.k * x

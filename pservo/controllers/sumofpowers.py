@@ -58,6 +58,15 @@ class SumOfPowersController(Controller):
         impl = self.params.implementation
         self._ints = [OperatorState(design_operator(a, self.ts, impl), k) for k, a in self._int_terms]
         self._ders = [OperatorState(design_operator(a, self.ts, impl), k) for k, a in self._der_terms]
+        self._d_plan = [self._plan(op) for op in self._ders]
+        self._i_plan = [self._plan(op) for op in self._ints]
+
+    @staticmethod
+    def _plan(op: OperatorState) -> tuple:
+        """What the hot loop needs of one operator, bound once (v keeps its identity)."""
+        if op.design.kind == "gl":
+            return (op, None, None, None, None, None, None)
+        return (None, op.v, op.r, op.c, range(op.n), op.k, op.half_ts)
 
     @property
     def operators(self) -> list[OperatorState]:
@@ -95,30 +104,61 @@ class SumOfPowersController(Controller):
         e = reference - measurement
         if self._pending is not None:
             self._bumpless(e, measurement)
-        d_in = -measurement if self._on_measurement else e
+        x_d = -measurement if self._on_measurement else e
         d = 0.0
-        for op in self._ders:
-            y = op.step(d_in)
-            op.commit(y)
-            d += y
+        # inline of OperatorState.advance (the same arithmetic): the hot path
+        for op, v, r, c, idx, k, half_ts in self._d_plan:
+            if op is not None:  # Grunwald-Letnikov
+                d += op.advance(x_d)
+                continue
+            x = x_d
+            for i in idx:
+                vi = v[i]
+                y = x + r[i] * vi
+                v[i] = vi + c[i] * (x - vi)
+                x = y
+            if half_ts is not None:  # trapezoidal accumulator
+                n = len(idx)
+                acc = v[n] + half_ts * (x + v[n + 1])
+                v[n + 1] = x
+                v[n] = x = acc
+            d += k * x
         u_pd = self.kp * e + d
-        ints = self._ints
-        if ints:
+        if not self._i_plan:
+            u = u_pd
+        else:
             i_new = 0.0
-            outs = []
-            for op in ints:
-                y = op.step(e)
-                outs.append(y)
-                i_new += y
+            saved = []
+            for op, v, r, c, idx, k, half_ts in self._i_plan:
+                if op is not None:
+                    i_new += op.step(e)
+                    continue
+                saved.append(v[:])
+                x = e
+                for i in idx:
+                    vi = v[i]
+                    y = x + r[i] * vi
+                    v[i] = vi + c[i] * (x - vi)
+                    x = y
+                if half_ts is not None:
+                    n = len(idx)
+                    acc = v[n] + half_ts * (x + v[n + 1])
+                    v[n + 1] = x
+                    v[n] = x = acc
+                i_new += k * x
             u = u_pd + i_new
             if (u > self.u_max and e > 0.0) or (u < self.u_min and e < 0.0):
                 u = u_pd + self._i_out  # clamping: hold the integrals
+                j = 0
+                for op, v, *_ in self._i_plan:
+                    if op is None:
+                        v[:] = saved[j]
+                        j += 1
             else:
-                for op, y in zip(ints, outs):
-                    op.commit(y)
+                for op, *_ in self._i_plan:
+                    if op is not None:
+                        op.commit(e)
                 self._i_out = i_new
-        else:
-            u = u_pd
         if u > self.u_max:
             return self.u_max
         if u < self.u_min:
