@@ -199,3 +199,14 @@ def test_malformed_frame_with_our_id_is_counted_not_fatal():
     short = can.Message(arbitration_id=0x185, data=[1, 2], is_extended_id=False)
     assert layout.classify(short).kind == "malformed"
     assert layout.classify(can.Message(arbitration_id=0x123, data=[1], is_extended_id=False)) is None
+
+
+def test_dbc_range_wider_than_its_bits_never_wraps(tmp_path):
+    text = calibration("can/analog-io-node.dbc").read_text()
+    # claim 0..20 V on the 16-bit, 0.2 mV signal: only 0..13.107 V fit in its bits
+    path = tmp_path / "wide.dbc"
+    path.write_text(text.replace('AO1_Voltage : 0|16@1+ (0.0002,0) [0|10]', 'AO1_Voltage : 0|16@1+ (0.0002,0) [0|20]'))
+    rig = can_rig("dbc")
+    rig = with_can(rig, dbc={**rig.raw["can"]["dbc"], "file": str(path)})
+    layout = layout_of(rig)
+    assert bytes(layout.command_frame(15.0).data)[:2] == struct.pack("<H", 65535)

@@ -85,14 +85,21 @@ class DbcLayout(Layout):
         if self.status is not None:
             require(self.status, self._sig["state_signal"], "the node state")
         # every other signal of our messages is sent as its DBC initial value (or 0)
+        # the values each signal can carry: its raw bits, narrowed by the DBC's [min|max]
         self._ranges = {}
         for msg in (self.command, self.sensors, self.sync, self.control, self.status):
             if msg is None:
                 continue
             for s in msg.signals:
-                lo = s.minimum if s.minimum is not None else s.conversion.raw_to_scaled(0 if not s.is_signed else -(2 ** (s.length - 1)))
-                hi = s.maximum if s.maximum is not None else s.conversion.raw_to_scaled(2**s.length - 1 if not s.is_signed else 2 ** (s.length - 1) - 1)
-                self._ranges[(msg.name, s.name)] = (min(lo, hi), max(lo, hi))
+                if s.is_float:
+                    raw_lo, raw_hi = -float("inf"), float("inf")
+                else:
+                    raw = (-(2 ** (s.length - 1)), 2 ** (s.length - 1) - 1) if s.is_signed else (0, 2**s.length - 1)
+                    a, b = (s.conversion.raw_to_scaled(r, decode_choices=False) for r in raw)
+                    raw_lo, raw_hi = min(a, b), max(a, b)
+                lo = raw_lo if s.minimum is None else max(raw_lo, s.minimum)
+                hi = raw_hi if s.maximum is None else min(raw_hi, s.maximum)
+                self._ranges[(msg.name, s.name)] = (lo, hi)
         self._register(self.command.frame_id, "command")
         self._register(self.sensors.frame_id, "sensors")
         for msg, kind in ((self.sync, "sync"), (self.control, "start"), (self.status, "heartbeat")):
