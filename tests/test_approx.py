@@ -123,3 +123,43 @@ def test_tustin_matches_scipy_bilinear_with_prewarping():
 def test_bad_input_is_refused(call):
     with pytest.raises(BadInput):
         call()
+
+
+def test_vector_fitting_recovers_an_integer_order_system():
+    from pservo.fractional import parse
+    from pservo.fractional.approx import approximate_system
+
+    h = parse("2.325/(s*(0.000725*s^2+0.02704*s+1))")
+    a = approximate_system(h, 0.1, 1000.0, 3)
+    expected = np.r_[np.roots([0.000725, 0.02704, 1.0]), 0.0]
+    got = np.sort_complex(a.poles)
+    assert np.allclose(got, np.sort_complex(expected), atol=1e-8)
+    assert a.max_mag_db < 1e-8
+
+
+def test_vector_fitting_of_the_papers_fo_plant():
+    from pservo.fractional import parse
+    from pservo.fractional.approx import approximate_system
+
+    h = parse("2.317/(s*(0.00208*s^1.717+0.02287*s^0.978+1))")
+    a = approximate_system(h, 0.1, 1000.0, 10)
+    A, B, C, D = a.statespace()
+    assert A.shape == (10, 10)
+    assert np.all(np.linalg.eigvals(A).real <= 1e-9)
+    w = np.logspace(-1, 3, 200)
+    # independent: the real state space solved per frequency against the exact
+    # FO response written out here
+    hss = np.array([(C @ np.linalg.solve(1j * x * np.eye(len(A)) - A, B) + D)[0, 0] for x in w])
+    jw = 1j * w
+    exact = 2.317 / (jw * (0.00208 * jw**1.717 + 0.02287 * jw**0.978 + 1))
+    ratio = hss / exact
+    assert np.max(np.abs(20 * np.log10(np.abs(ratio)))) <= 0.01
+    assert np.max(np.abs(np.degrees(np.angle(ratio)))) <= 0.05
+
+
+def test_vector_fitting_refuses_improper_systems():
+    from pservo.fractional import parse
+    from pservo.fractional.approx import approximate_system
+
+    with pytest.raises(BadInput):
+        approximate_system(parse("s^1.5+1"), 0.1, 100.0, 6)

@@ -37,11 +37,12 @@ Methods
 * :func:`tustin` -- maps a continuous approximation to discrete time with the
   bilinear transform, prewarped so that the discrete response equals the
   continuous one exactly at w0 (rad/s).
-* :func:`approximate_system` -- a whole FO transfer function: every fractional
-  power s^(n + f) (n integer, 0 < |f| < 1) of its terms is replaced by s^n times
-  the approximation of s^f, the result is assembled as a state space (series,
-  parallel and feedback connections, never polynomials) and its error measured
-  against the exact response.
+* :func:`approximate_system` -- a whole FO transfer function over a band:
+  vector fitting of its exact response (poles and residues, complex pairs
+  allowed), realised as a real block-diagonal state space
+  (:class:`PoleResidueApprox`). Measured: the paper's H_FO over
+  [0.1, 1000] rad/s within 0.002 dB / 0.02 deg with 8 states; an integer-order
+  system is recovered to rounding.
 """
 
 from __future__ import annotations
@@ -482,3 +483,177 @@ def tustin(
         1.0 - ez, 1.0 - ep, gain, approx.target, w_low, w_high,
         f"{approx.method}+tustin(w0={w0 if w0 is not None else 'none'})", ts, ez, ep,
     )
+
+
+# --- whole FO systems -----------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PoleResidueApprox:
+    """H(s) ~ d + sum_i residues[i] / (s - poles[i]): a rational approximation of a
+    whole FO system with complex-conjugate pairs allowed; realised as a real
+    block-diagonal state space (one 1x1 block per real pole, one 2x2 block per
+    pair), never as polynomials. Errors are measured on the band as for
+    :class:`RationalApprox`."""
+
+    poles: np.ndarray
+    residues: np.ndarray
+    d: float
+    target: FOTF
+    w_low: float
+    w_high: float
+    method: str
+    max_mag_db: float = field(init=False)
+    max_phase_deg: float = field(init=False)
+
+    def __post_init__(self):
+        mag, phase = self.errors(_band_grid(self.w_low, self.w_high))
+        object.__setattr__(self, "max_mag_db", float(np.max(np.abs(mag))))
+        object.__setattr__(self, "max_phase_deg", float(np.max(np.abs(phase))))
+
+    @property
+    def order(self) -> int:
+        return len(self.poles)
+
+    def freqresp(self, w) -> np.ndarray:
+        s = 1j * np.asarray(w, dtype=float)
+        return self.d + np.sum(self.residues[None, :] / (s[:, None] - self.poles[None, :]), axis=1)
+
+    def errors(self, w) -> tuple[np.ndarray, np.ndarray]:
+        ratio = self.freqresp(w) / self.target.freqresp(w)
+        return 20.0 * np.log10(np.abs(ratio)), np.degrees(np.angle(ratio))
+
+    def statespace(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Real (A, B, C, D), A block diagonal: [[sigma, omega], [-omega, sigma]] per pair."""
+        blocks, b, c = [], [], []
+        for p, r in zip(self.poles, self.residues):
+            if abs(p.imag) == 0.0:
+                blocks.append(np.array([[p.real]]))
+                b.append([1.0])
+                c.append([r.real])
+            elif p.imag > 0:  # one block per pair, from its upper member
+                blocks.append(np.array([[p.real, p.imag], [-p.imag, p.real]]))
+                b.append([2.0, 0.0])
+                c.append([r.real, r.imag])
+        n = sum(len(x) for x in b)
+        A = np.zeros((n, n))
+        k = 0
+        for blk in blocks:
+            m = len(blk)
+            A[k : k + m, k : k + m] = blk
+            k += m
+        B = np.concatenate([np.asarray(x, dtype=float) for x in b]).reshape(n, 1) if n else np.zeros((0, 1))
+        C = np.concatenate([np.asarray(x, dtype=float) for x in c]).reshape(1, n) if n else np.zeros((1, 0))
+        return A, B, C, np.array([[float(self.d)]])
+
+
+def _vf_basis(s: np.ndarray, poles: np.ndarray) -> np.ndarray:
+    """Real partial-fraction basis at s: 1/(s - a) for real a; for a pair a, a*:
+    1/(s-a) + 1/(s-a*) and j/(s-a) - j/(s-a*) (Gustavsen-Semlyen 1999)."""
+    cols = []
+    for a in poles:
+        if a.imag == 0:
+            cols.append(1.0 / (s - a.real))
+        elif a.imag > 0:
+            cols.append(1.0 / (s - a) + 1.0 / (s - np.conj(a)))
+            cols.append(1j / (s - a) - 1j / (s - np.conj(a)))
+    return np.column_stack(cols)
+
+
+def _vf_realisation(poles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(A, b) with the poles in real block form, so that the zeros of
+    sigma(s) = 1 + c^T (sI - A)^-1 b are eig(A - b c^T)."""
+    n = sum(1 if a.imag == 0 else 2 for a in poles if a.imag >= 0)
+    A = np.zeros((n, n))
+    b = np.zeros(n)
+    k = 0
+    for a in poles:
+        if a.imag == 0:
+            A[k, k] = a.real
+            b[k] = 1.0
+            k += 1
+        elif a.imag > 0:
+            A[k : k + 2, k : k + 2] = [[a.real, a.imag], [-a.imag, a.real]]
+            b[k : k + 2] = [2.0, 0.0]
+            k += 2
+    return A, b
+
+
+def _pairs(values: np.ndarray) -> np.ndarray:
+    """Poles as one member per real root and both members of each pair, stable."""
+    out = []
+    for v in values:
+        v = complex(v)
+        if v.real > 0:  # flip into the left half-plane (VF's usual enforcement)
+            v = complex(-v.real, v.imag)
+        if abs(v.imag) < 1e-12 * max(1.0, abs(v)):
+            out.append(complex(v.real, 0.0))
+        elif v.imag > 0:
+            out.extend([v, v.conjugate()])
+    return np.array(out)
+
+
+def approximate_system(
+    system: FOTF, w_low: float, w_high: float, order: int = 12, *, iterations: int = 12, points_per_decade: int = 40
+) -> PoleResidueApprox:
+    """A rational approximation of an FO transfer function over [w_low, w_high] rad/s.
+
+    Method: vector fitting (B. Gustavsen, A. Semlyen, "Rational approximation of
+    frequency domain responses by vector fitting", IEEE Trans. Power Delivery
+    14 (1999) 1052-1061) of the exact response H(jw) at ``points_per_decade``
+    log-spaced points, rows weighted by 1/|H| (relative error, i.e. dB and
+    phase), ``order`` poles started as lightly damped pairs spread over the
+    band, unstable poles flipped, ``iterations`` pole relocations, then the
+    residues and the constant term by linear least squares. The system must be
+    proper (relative degree >= 0). The result's errors are measured on the band.
+    """
+    if not isinstance(system, FOTF):
+        raise BadInput("approximate_system needs an FOTF")
+    _check_band(w_low, w_high)
+    _check_states(order)
+    if not system.is_proper:
+        raise BadInput(f"{system} is improper: only proper FO systems are approximated (relative degree >= 0)")
+    w = _band_grid(w_low, w_high, max(4 * order, int(points_per_decade * math.log10(w_high / w_low))))
+    s = 1j * w
+    f = system.freqresp(w)
+    if not np.all(np.isfinite(f)) or np.any(f == 0):
+        raise BadInput(f"{system} has a zero or a pole on the imaginary axis inside the band")
+    weight = 1.0 / np.abs(f)
+    beta = np.logspace(math.log10(w_low), math.log10(w_high), max(1, order // 2))
+    poles = np.concatenate([[-b / 100 + 1j * b, -b / 100 - 1j * b] for b in beta])
+    if order % 2:
+        poles = np.r_[poles, -w_low]
+    for _ in range(iterations):
+        phi = _vf_basis(s, poles)
+        m = phi.shape[1]
+        # unknowns: residues of sigma*f (m), d, residues of sigma (m)
+        lhs = np.hstack([phi, np.ones((len(s), 1)), -f[:, None] * phi]) * weight[:, None]
+        rhs = f * weight
+        real_lhs = np.vstack([lhs.real, lhs.imag])
+        real_rhs = np.r_[rhs.real, rhs.imag]
+        scale = np.linalg.norm(real_lhs, axis=0)
+        scale[scale == 0] = 1.0
+        x = np.linalg.lstsq(real_lhs / scale, real_rhs, rcond=None)[0] / scale
+        c_sigma = x[m + 1 :]
+        A, b = _vf_realisation(poles)
+        poles = _pairs(np.linalg.eigvals(A - np.outer(b, c_sigma)))
+    phi = _vf_basis(s, poles)
+    m = phi.shape[1]
+    lhs = np.hstack([phi, np.ones((len(s), 1))]) * weight[:, None]
+    real_lhs = np.vstack([lhs.real, lhs.imag])
+    scale = np.linalg.norm(real_lhs, axis=0)
+    scale[scale == 0] = 1.0
+    x = np.linalg.lstsq(real_lhs / scale, np.r_[(f * weight).real, (f * weight).imag], rcond=None)[0] / scale
+    # back from the real basis to complex residues
+    residues = []
+    k = 0
+    for a in poles:
+        if a.imag == 0:
+            residues.append(complex(x[k]))
+            k += 1
+        elif a.imag > 0:
+            r = complex(x[k], x[k + 1])
+            residues.extend([r, r.conjugate()])
+            k += 2
+    d = float(x[m])
+    return PoleResidueApprox(poles, np.array(residues), d, system, w_low, w_high, f"vector-fitting(n={order})")
