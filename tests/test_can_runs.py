@@ -24,15 +24,16 @@ speed_m_s = 0.2
 settle_s = 0.01
 
 [step]
-offset_m = 0.3
+offset_m = {offset}
 amplitude_m = 0.05
 duration_s = {duration}
 """
 
 
-def track(tmp_path, device, duration: float, controller: str = "4", progress=None):
+def track(tmp_path, device, duration: float, controller: str = "4", progress=None, offset: float = 0.3):
+    tmp_path.mkdir(parents=True, exist_ok=True)
     protocol = tmp_path / "track.toml"
-    protocol.write_text(PROTOCOL.format(duration=duration))
+    protocol.write_text(PROTOCOL.format(duration=duration, offset=offset))
     return run_track("step", controller=controller, device=device, runs_dir=tmp_path / "runs", seed=3,
                      protocol=protocol, progress=progress)
 
@@ -56,6 +57,34 @@ def test_clean_run_over_can_completes(tmp_path):
         rise = record.signals["position"][-2] - 0.3
         assert rise == pytest.approx(0.05 * (1 - 2.718281828459045 ** (-0.8 * 0.2)), abs=0.4e-3)
         finished_safely(result, emulator)
+
+
+@pytest.mark.parametrize("layout, lsb", [("dbc", 12e-6), ("canopen", 18.75e-6)])
+def test_runner_over_can_equals_the_runner_on_sim(tmp_path, layout, lsb):
+    """The same run (P 4 V/m, 5 cm step, 0.3 s, seed 7) through the runner on the
+    sim device and over CAN to the emulator serving the same sim."""
+    from pservo.devices.sim import SimDevice, params_from_section
+
+    rig = can_rig(layout, "lockstep", reply_timeout_s=2.0)
+
+    def sim():
+        params, options = params_from_section(rig.section("sim"), "test")
+        return SimDevice(params, 7, rig=rig, **options)
+
+    sim().advance(0.001)  # compile the kernel before the paced run
+    # Start 20.5 mm below the step (an approach of 102.5 samples at 0.2 m/s): the
+    # approach's length then cannot flip with the last bit of the start reading
+    # (0.3 m over CAN decodes as 0.30000000000000004).
+    on_sim = track(tmp_path / "sim", sim(), duration=0.3, offset=0.3205)
+    with served(rig, plant=sim()) as (emulator, device):
+        over_can = track(tmp_path / "can", device, duration=0.3, offset=0.3205)
+    assert on_sim.status == over_can.status == "complete"
+    y_sim = open_run(on_sim.path).signals["position"]
+    y_can = open_run(over_can.path).signals["position"]
+    assert len(y_sim) == len(y_can) and y_sim[-1] - y_sim[0] > 0.02
+    assert abs(y_can - y_sim).max() <= 2 * lsb
+    assert over_can.metrics["ise"] == pytest.approx(on_sim.metrics["ise"], rel=1e-3)  # measured 2e-6, 4e-5
+    assert over_can.metrics["max_abs_error"] == pytest.approx(on_sim.metrics["max_abs_error"], abs=lsb)
 
 
 @pytest.mark.parametrize(
