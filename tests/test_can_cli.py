@@ -8,6 +8,7 @@ import json
 import os
 import random
 import re
+import signal
 import subprocess
 import sys
 import time
@@ -117,3 +118,18 @@ def test_emulator_process_that_cannot_start_is_one_device_error(tmp_path):
     rig.write_text('[device]\nkind = "sim"\n')
     with pytest.raises(DeviceError, match="did not start: .*not a CAN one"):
         EmulatorProcess(rig).start()
+
+
+def test_emulate_ctrl_c_exits_0_with_the_valve_centred(tmp_path):
+    proc = subprocess.Popen([sys.executable, "-m", "pservo", "emulate", "--rig", udp_rig(tmp_path, "canopen")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().startswith("emulating")
+        proc.send_signal(signal.SIGINT)  # Ctrl-C
+        _, err = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, err
+    assert "valve centred" in err
