@@ -8,6 +8,18 @@ side) use the same layout object, so the two ends cannot disagree.
 
 Node states in heartbeats use the CANopen NMT codes for both layouts
 (CiA 301: 0 boot-up, 4 stopped, 5 operational, 127 pre-operational).
+
+Numbers: physical -> node value is the rig's linear scaling inverted; the
+layout then rounds to the nearest count of the signal (cantools for DBC, Python
+``round`` for CANopen integers) and clamps to what the signal can carry, so a
+value within range comes back with an error of at most half a count (e.g. 6 um
+of position for the shipped DBC rig, 9.4 um for the CANopen one) and an out of
+range value saturates instead of wrapping.
+
+References: CiA 301 v4.2 (CANopen application layer: NMT, SYNC, PDO mapping,
+heartbeat), CiA 401 v3.0 (generic I/O modules: 0x6401, 0x6411, 0x6443/0x6444),
+CiA 306 (EDS files), Vector's "DBC File Format Documentation" v1.0.5,
+linux/can/error.h (SocketCAN error frames).
 """
 
 from __future__ import annotations
