@@ -14,7 +14,7 @@ import pytest
 from pservo.devices.can import open_can_device, parse_can_section
 from pservo.devices.can.layout import make_layout
 from pservo.errors import BadInput, DeviceError
-from pservo.paths import calibration
+from pservo.paths import calibration, calibrations_dir
 from pservo.store.rigfile import load_rig
 from test_can_support import can_rig, no_emulator_threads_left  # noqa: F401 (fixture)
 
@@ -210,3 +210,18 @@ def test_dbc_range_wider_than_its_bits_never_wraps(tmp_path):
     rig = with_can(rig, dbc={**rig.raw["can"]["dbc"], "file": str(path)})
     layout = layout_of(rig)
     assert bytes(layout.command_frame(15.0).data)[:2] == struct.pack("<H", 65535)
+
+
+def test_shipped_eds_is_a_cia401_node_consistent_with_its_rig():
+    import canopen
+
+    rig = can_rig("canopen")
+    od = canopen.objectdictionary.import_od(str(calibrations_dir() / "can" / "analog-io-node.eds"), 5)
+    assert od[0x1000].default & 0xFFFF == 401  # device profile number (CiA 301 object 0x1000)
+    assert od[0x1000].default >> 16 & 0b1100 == 0b1100  # analogue inputs and outputs (CiA 401)
+    valve_gain = rig.raw["can"]["signals"]["valve"]["gain"]
+    # the output's error value (what the node puts out when the master is lost) is the valve centre
+    assert od[0x6444][1].default * valve_gain == pytest.approx(rig.valve.centre_v)
+    assert od[0x6443][1].default == 1  # error mode: go to the error value
+    assert od[0x1800][1].default == 0x185 and od[0x1400][1].default == 0x205  # $NODEID + 0x180 / 0x200
+    assert od[0x1017].default == round(rig.raw["can"]["heartbeat_period_s"] * 1000)  # ms
