@@ -15,6 +15,11 @@ Two modes, named by the rig file's ``[can] mode``:
   ``Sample.age`` = (ticks since the last fresh frame) x ``sample_time_s``, so
   the watchdog sees the same ages on every run. ``Sample.t`` = tick x sample time.
 
+Opening sends the layout's start request (NMT start / NODE_CTRL), repeated
+every 50 ms, and waits up to ``open_timeout_s`` for the first sensor frame:
+DeviceError if none comes. A lockstep tick whose answer is lost costs
+``reply_timeout_s`` of wall time, so keep it short where frames may be lost.
+
 Only frames with the layout's ids are used; others are ignored (counted). A
 bus-off error frame (SocketCAN's CAN_ERR_BUSOFF) or a failing send raises
 DeviceError. The valve-centre command is sent on every close (the base class's
