@@ -306,12 +306,17 @@ def refined_oustaloup(a: float, w_low: float, w_high: float, n: int = 9, b: floa
 
 def _initial_corners(a: float, w_b: float, w_h: float, n: int) -> tuple[np.ndarray, np.ndarray]:
     """Zero and pole corner frequencies (rad/s, > 0) to start a fit of s^a from:
-    Oustaloup for |a| < 1; for |a| >= 1 the integer part is one extra pair
-    (a zero far below the band and a pole far above it, or the reverse)."""
-    if abs(a) < 1:
+    Oustaloup for |a| <= 0.75; beyond, s^(+-1) s^(a -+ 1), the integer part one
+    extra pair (a zero far below the band and a pole far above it, or the
+    reverse) and the rest by Oustaloup (at least +-0.05, so that its pairs do
+    not start as cancelling zero/pole pairs)."""
+    if abs(a) <= 0.75 or n == 1:
         return _oustaloup_roots(a, w_b, w_h, n)
     sign = 1.0 if a > 0 else -1.0
-    wz, wp = _oustaloup_roots(a - sign, w_b, w_h, n - 1) if n > 1 else (np.array([]), np.array([]))
+    rest = a - sign
+    if abs(rest) < 0.05:
+        rest = 0.05 if rest >= 0 else -0.05
+    wz, wp = _oustaloup_roots(rest, w_b, w_h, n - 1)
     lo, hi = w_b * 1e-3, w_h * 1e3
     if sign > 0:
         return np.r_[wz, lo], np.r_[wp, hi]
@@ -347,7 +352,7 @@ def fit_power(
     ``least_squares``) on the complex log error log(H / (jw)^a) at
     ``points_per_decade`` log-spaced points per decade, started from Oustaloup
     over the band widened by one pole spacing at each end (Tustin-mapped for
-    discrete). Accuracy is measured, not assumed: see ``max_mag_db`` /
+    discrete); no pole corner below w_low / 1000. Accuracy is measured, not assumed: see ``max_mag_db`` /
     ``max_phase_deg``. Orders: -1 < a < 1 continuous; -2 < a < 2 discrete
     (the integer part is carried by one zero near z = 1 or one pole near it).
     """
@@ -430,7 +435,19 @@ def fit_power(
         return np.vstack([jac.real, jac.imag, residual_hf(x)[1]])
 
     x0[-1] = -float(np.mean(np.real(model_log(x0) - target_log)))
-    sol = least_squares(residual, x0, jac=jacobian, method="trf", x_scale="jac", max_nfev=300)
+    # No pole corner below w_low / 1000 (a pole on z = 1 would be an integrator
+    # the band does not ask for, and 1 - p would lose its precision).
+    lower = np.full(2 * n + 1, -np.inf)
+    upper = np.full(2 * n + 1, np.inf)
+    if ts is None:
+        lower[n : 2 * n] = math.log(w_low * 1e-3)
+    else:
+        c_min = 1e-3 * w_low * ts
+        upper[n : 2 * n] = math.log(2.0 / c_min - 1.0)
+    x0 = np.clip(x0, lower + 1e-9, upper - 1e-9)
+    sol = least_squares(
+        residual, x0, jac=jacobian, bounds=(lower, upper), method="trf", x_scale="jac", max_nfev=300
+    )
     x = sol.x
     if ts is None:
         vz, vp = np.exp(x[:n]), np.exp(x[n : 2 * n])
