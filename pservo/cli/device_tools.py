@@ -61,7 +61,7 @@ def check(app: AppContext, duration: float, fmt: str) -> None:
 @click.command("emulate")
 @click.option("--rig", "rig_path", type=click.Path(dir_okay=False, path_type=Path), help="CAN rig file (default: the global --rig, else the shipped DBC rig).")
 @click.option("--duration", type=click.FloatRange(min=0.0, min_open=True), help="Stop after this many seconds (default: until Ctrl-C/SIGTERM).")
-@click.option("--mode", type=click.Choice(["free", "lockstep"]), help="Override the rig file's [can] mode.")
+@click.option("--mode", type=click.Choice(["free", "lockstep"]), help="Override the rig file's [can] mode (the device's rig file must say the same).")
 @click.option("--interface", help="Override the rig file's python-can interface.")
 @click.option("--channel", help="Override the rig file's channel.")
 @click.option("--drop", type=click.FloatRange(0.0, 1.0), default=0.0, show_default=True, help="Fraction of sensor frames dropped.")
