@@ -82,10 +82,10 @@ def main() -> None:
     dev = open_device("sim", seed=0)
     rows.append(("sim device, runner loop: read, command, advance(1 ms)", "0.1 ms", best_rate(p_loop(dev, 5.0), 5.0)))
 
-    for spec in ("model:H", "model:H_fo"):
+    for spec, how in (("model:H", "ZOH state recursion"), ("model:H_fo", "superposition, history grows")):
         try:
             rate = best_rate(lambda: p_loop(open_device(spec, seed=0), 14.0)(), 14.0)
-            rows.append((f"{spec} device, runner loop over 14 s (history grows)", "exact", rate))
+            rows.append((f"{spec} device, runner loop over 14 s ({how})", "exact", rate))
         except Exception as exc:  # noqa: BLE001 - the FO step response may not be installed
             rows.append((f"{spec} device: not available ({type(exc).__name__})", "-", (float("nan"), float("nan"))))
 

@@ -150,3 +150,16 @@ def test_textbook_step_responses(text, exact):
     got = _device_run(dev, [1.0] * 50)
     t = np.arange(1, 51) * TS
     assert np.allclose(got, exact(t), rtol=1e-12, atol=1e-14)
+
+
+def test_fractional_model_under_random_commands_matches_an_fft_superposition():
+    # the device's running sum against timeresp.zoh_response (FFT convolution of
+    # the same held steps): checks the superposition and its doubling chunks
+    timeresp = pytest.importorskip("pservo.fractional.timeresp")
+    text = "2.317/(s*(0.00208*s^1.717+0.02287*s^0.978+1))"
+    rng = np.random.default_rng(4)
+    u = np.repeat(rng.uniform(-0.5, 0.5, 125), 20)  # 2500 samples
+    dev = ModelDevice(parse(text), seed=0, initial_position_m=0.0)
+    got = _device_run(dev, u)  # got[n-1] = y(n ts)
+    want = timeresp.zoh_response(parse(text), u, TS)  # want[k] = y(k ts)
+    assert np.max(np.abs(got[:-1] - want[1:])) < 1e-9 * np.max(np.abs(want))

@@ -1,23 +1,25 @@
 """``model:SPEC``: a linear or fractional-order model drives the loop.
 
 The model maps the valve command (V relative to the valve centre) to the piston
-position (m). With the command u_k held over each sample interval (zero-order
-hold), the position at the sample instants t_n = n ts is exactly
+position (m). The command u_k is held over each sample interval (zero-order
+hold) and the position is read at the sample instants t_n = n ts, before the
+command of that instant; both paths below are exact for that input:
 
-    y_n = y0 + sum_{k<n} (u_k - u_{k-1}) g((n - k) ts),    u_{-1} = 0,
+- rational (integer-order) models: the exact ZOH discretisation of a
+  state-space realisation (controllable canonical form; Ad, Bd from the matrix
+  exponential of the augmented matrix, scipy.linalg.expm: C. Van Loan,
+  "Computing integrals involving the matrix exponential", IEEE TAC 23 (1978)
+  395-404): x_{n+1} = Ad x_n + Bd u_n, y_{n+1} = C x_{n+1} + D u_n. Exact to
+  rounding for the low orders of the paper's models (the companion form loses
+  accuracy at high orders, beyond about 10). Constant cost per sample.
+- fractional-order models (long memory): superposition of held steps,
 
-with g(t) the model's unit step response (superposition of held steps). g is
-sampled once per sample instant, in chunks that double as the run grows:
+      y_n = y0 + sum_{k<n} (u_k - u_{k-1}) g((n - k) ts),    u_{-1} = 0,
 
-- rational (integer-order) models: the exact zero-order-hold discretisation of
-  a state-space realisation (matrix exponential of the augmented matrix,
-  scipy.linalg.expm; exact to rounding; C. Van Loan, "Computing integrals
-  involving the matrix exponential", IEEE TAC 23 (1978) 395-404);
-- fractional-order models: ``pservo.fractional.timeresp.step_response`` (its
-  docstring states its method and accuracy).
-
-Per-sample cost: one dot product over the history (O(n)); 14 s at 1 ms is
-about 10^8 multiply-adds in all (bench/sim_speed.py measures it).
+  with g the unit step response from ``pservo.fractional.timeresp.step_response``
+  (its docstring states its method and accuracy), sampled in chunks that double
+  as the run grows. Cost per sample: one dot product over the history, O(n):
+  14 s at 1 ms is about 10^8 multiply-adds in all (bench/sim_speed.py).
 """
 
 from __future__ import annotations
@@ -65,11 +67,9 @@ def model_options(section: dict, where: str = "[model]") -> dict:
     return out
 
 
-class _RationalStep:
-    """Samples g(j ts) of a rational model's step response, j = 0, 1, 2, ...,
-    by the exact ZOH recursion x_{j+1} = Ad x_j + Bd, g_j = C x_j + D
-    (controllable canonical realisation; the step starts just after t = 0, so
-    g_0 = 0)."""
+class _RationalZOH:
+    """Exact ZOH propagation of a rational model: ``step(u)`` holds u (V) over
+    one sample interval and returns the output at the next instant."""
 
     def __init__(self, tf: FOTF, ts: float):
         import scipy.linalg
@@ -84,24 +84,18 @@ class _RationalStep:
         self._c = (b[1:] - b[0] * den[1:])[::-1].copy()  # coefficients of s^0 .. s^(n-1)
         # companion form: x_i' = x_{i+1}, x_n' = -a_n x_1 - ... - a_1 x_n + u
         aug = np.zeros((n + 1, n + 1))
-        aug[: n - 1, 1:n] = np.eye(n - 1) if n > 1 else aug[: n - 1, 1:n]
+        if n > 1:
+            aug[: n - 1, 1:n] = np.eye(n - 1)
         if n:
             aug[n - 1, :n] = -den[1:][::-1]
             aug[n - 1, n] = 1.0
         e = scipy.linalg.expm(aug * ts)
         self._ad, self._bd = e[:n, :n], e[:n, n]
         self._x = np.zeros(n)
-        self._next = 0
 
-    def samples(self, j0: int, j1: int) -> np.ndarray:
-        assert j0 == self._next
-        out = np.empty(j1 - j0)
-        x, ad, bd, c, d = self._x, self._ad, self._bd, self._c, self._d
-        for i in range(j1 - j0):
-            out[i] = 0.0 if j0 + i == 0 else float(c @ x) + d
-            x = ad @ x + bd
-        self._x, self._next = x, j1
-        return out
+    def step(self, u: float) -> float:
+        self._x = self._ad @ self._x + self._bd * u
+        return float(self._c @ self._x) + self._d * u
 
 
 class _FractionalStep:
@@ -127,6 +121,33 @@ class _FractionalStep:
         if not np.all(np.isfinite(g)):
             raise BadInput(f"the step response of {self._tf} is not finite at t = {t[~np.isfinite(g)][0]:g} s")
         return g
+
+
+class _Superposition:
+    """y_n - y0 as a sum of held steps over the whole command history (any
+    model with a step-response source; used for fractional orders)."""
+
+    def __init__(self, source: _FractionalStep):
+        self._source = source
+        self._g = np.zeros(0)  # g(j ts), j = 0 .. len-1
+        self._g_rev = np.zeros(0)  # g reversed: a forward, contiguous slice is g[n], ..., g[1]
+        self._du = np.zeros(_FIRST_CHUNK)  # command increments u_k - u_{k-1} (V)
+        self._n = 0  # commands so far
+        self._u_prev = 0.0
+
+    def step(self, u: float) -> float:
+        n = self._n
+        if n >= self._du.size:
+            self._du = np.concatenate([self._du, np.zeros(self._du.size)])
+        self._du[n] = u - self._u_prev
+        self._u_prev = u
+        n += 1
+        if n >= self._g.size:
+            size = max(_FIRST_CHUNK, 2 * self._g.size)
+            self._g = np.concatenate([self._g, self._source.samples(self._g.size, size)])
+            self._g_rev = self._g[::-1].copy()
+        self._n = n
+        return _history_dot(self._du, self._g_rev, n)
 
 
 class ModelDevice(Device):
@@ -181,13 +202,9 @@ class ModelDevice(Device):
         self._rng = np.random.default_rng(self.seed)
         self._pacer = WallClockPacer() if realtime else None
         self.ts: float | None = None
-        self._source = None
-        self._g = np.zeros(0)  # g(j ts), j = 0 .. len-1
-        self._g_rev = np.zeros(0)  # g reversed: a forward, contiguous slice is g[n], ..., g[1]
-        self._du = np.zeros(_FIRST_CHUNK)  # command increments u_k - u_{k-1} (V)
+        self._propagator = None  # _RationalZOH or _Superposition, made at the first advance
         self._n = 0  # sample instants passed
         self._u = 0.0  # command held now (V relative to centre)
-        self._u_prev = 0.0  # command held over the previous interval
         self._y = self.initial_position_m  # true output now (m)
         self._sample = self._measure()
 
@@ -212,22 +229,14 @@ class ModelDevice(Device):
             raise BadInput(f"model device: advance needs a positive time step, not {dt_s!r} s")
         if self.ts is None:
             self.ts = float(dt_s)
-            self._source = (_RationalStep if self.tf.is_integer_order else _FractionalStep)(self.tf, self.ts)
+            if self.tf.is_integer_order:
+                self._propagator = _RationalZOH(self.tf, self.ts)
+            else:
+                self._propagator = _Superposition(_FractionalStep(self.tf, self.ts))
         elif abs(dt_s - self.ts) > 1e-9 * self.ts:
             raise BadInput(f"model device: the sample time is fixed at {self.ts:g} s by the first step; got {dt_s:g} s")
-        n = self._n
-        if n >= self._du.size:
-            self._du = np.concatenate([self._du, np.zeros(self._du.size)])
-        self._du[n] = self._u - self._u_prev
-        self._u_prev = self._u
-        n += 1
-        if n >= self._g.size:
-            size = max(_FIRST_CHUNK, 2 * self._g.size)
-            self._g = np.concatenate([self._g, self._source.samples(self._g.size, size)])
-            self._g_rev = self._g[::-1].copy()
-        # y_n = y0 + sum_{k<n} du_k g[n-k]; g[n-k] = g_rev[last - n + k]
-        self._y = self.initial_position_m + _history_dot(self._du, self._g_rev, n)
-        self._n = n
+        self._y = self.initial_position_m + self._propagator.step(self._u)
+        self._n += 1
         self._sample = self._measure()
         if self._pacer is not None:
             self._pacer.wait_until(self.t)
