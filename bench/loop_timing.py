@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import subprocess
 import sys
 import tempfile
 import time
@@ -31,6 +30,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from pservo.devices.can.emulator import EmulatorProcess  # noqa: E402
 from pservo.runner import run_track  # noqa: E402
 from pservo.runner.clock import DeadlineClock  # noqa: E402
 from pservo.store.runfile import open_run  # noqa: E402
@@ -54,17 +54,6 @@ def _empty_loop_lateness(seconds: float, ts: float) -> np.ndarray:
     return np.array([clock.wait(k) for k in range(1, n + 1)])
 
 
-def _start_emulator(duration_s: float, fifo: bool) -> tuple[subprocess.Popen, bool]:
-    cmd = [sys.executable, "-m", "pservo", "-q", "--seed", "1", "emulate", "--rig", str(CAN_RIG),
-           "--duration", f"{duration_s:g}"]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    line = proc.stdout.readline()  # "emulating ... ; Ctrl-C to stop" once the bus is open
-    if not line.startswith("emulating"):
-        proc.kill()
-        raise SystemExit(f"the emulator did not start: {line}{proc.stderr.read()}")
-    return proc, fifo and _fifo(proc.pid, 50)
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=60.0, help="test duration (s), default 60")
@@ -78,7 +67,8 @@ def main() -> None:
     floor = _empty_loop_lateness(3.0, args.ts)
     try:
         if args.device == "can":
-            emulator, emu_fifo = _start_emulator(args.duration + 30.0, args.fifo)
+            emulator = EmulatorProcess(CAN_RIG, seed=1, args=("--duration", f"{args.duration + 60:g}")).start()
+            emu_fifo = args.fifo and _fifo(emulator.process.pid, 50)
             time.sleep(0.5)
         with tempfile.TemporaryDirectory() as runs:
             t0 = time.perf_counter()
@@ -89,11 +79,7 @@ def main() -> None:
             rec = open_run(result.path)
     finally:
         if emulator is not None:
-            emulator.terminate()
-            try:
-                emulator.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                emulator.kill()
+            emulator.stop()
 
     late = rec.signals["lateness"]
     late = late[np.isfinite(late)]

@@ -2,6 +2,9 @@
 sim and model:SPEC, the path alone on stdout, reproducible signals for one
 seed, and bad input as exit 2 with one line and no file left behind."""
 
+import os
+from pathlib import Path
+
 import numpy as np
 import pytest
 from click.testing import CliRunner
@@ -12,7 +15,10 @@ from pservo.store.runfile import open_run
 
 def _run(tmp_path, *args, device="sim", seed="3"):
     runs = tmp_path / "runs"
-    result = CliRunner().invoke(cli, ["--device", device, "--runs", str(runs), "--seed", seed, *args])
+    pre = []
+    if args[:1] == ("--rig",):
+        pre, args = list(args[:2]), args[2:]
+    result = CliRunner().invoke(cli, ["--device", device, *pre, "--runs", str(runs), "--seed", seed, *args])
     return result, runs
 
 
@@ -103,3 +109,50 @@ def test_unwritable_runs_folder_exits_2(tmp_path):
     result = CliRunner().invoke(cli, ["--runs", str(blocker / "runs"), "track", "--ref", "sine"])
     assert result.exit_code == 2
     assert result.stderr.startswith("pservo: error: cannot make the runs folder")
+
+
+def _can_rig(tmp_path) -> Path:
+    """The shipped CAN rig on a multicast group of this test's own (no cross-talk
+    with other runs), in lockstep mode: the node steps its plant once per SYNC, so
+    the run does not depend on how busy this shared machine is."""
+    from pservo.paths import calibrations_dir
+
+    base = calibrations_dir() / "laski"
+    text = (base / "rig-can-dbc.toml").read_text()
+    group = f"239.74.164.{10 + os.getpid() % 200}"
+    text = text.replace('channel = "239.74.163.2"', f'channel = "{group}"')
+    text = text.replace('file = "../can/analog-io-node.dbc"', f'file = "{(base / "../can/analog-io-node.dbc").resolve()}"')
+    text = text.replace('mode = "free"', 'mode = "lockstep"')
+    assert group in text and str(calibrations_dir()) in text and "lockstep" in text
+    path = tmp_path / "rig-can.toml"
+    path.write_text(text)
+    return path
+
+
+def test_every_acquisition_command_over_can_to_the_emulator(tmp_path):
+    pytest.importorskip("msgpack")
+    rig = _can_rig(tmp_path)
+    from pservo.devices.can.emulator import EmulatorProcess
+
+    steps = tmp_path / "steps.toml"
+    steps.write_text(
+        'kind = "identify-step"\nts = 0.001\ncontroller = "4"\n'
+        "[steps]\nlevels_m = [0.3, 0.35, 0.3]\nhold_s = 0.4\n[approach]\nspeed_m_s = 0.2\nsettle_s = 0.2\n"
+    )
+    commands = [
+        ["track", "--ref", "step", "--controller", "4", "--amplitude", "0.03", "--offset", "0.3", "--duration", "0.5"],
+        ["warmup", "--moves", "1"],
+        ["identify", "step", "--protocol", str(steps)],
+        ["identify", "dft", "--period", "0.2", "--m", "1"],
+    ]
+    with EmulatorProcess(rig, seed=1, args=("--duration", "120")):
+        for args in commands:
+            result, runs = _run(tmp_path, "--rig", str(rig), *args, device="can")
+            assert result.exit_code == 0, (args, result.output)
+    records = [open_run(p) for p in _files(runs)]
+    assert sorted(r.kind for r in records) == ["identify-dft", "identify-step", "track", "warmup"]
+    for rec in records:
+        assert rec.status == "complete" and rec.attrs["device"]["kind"] == "can"
+        late = rec.signals["lateness"][1:-1]
+        assert np.isfinite(late).all()  # a real device is always paced
+        assert rec.signals["valve"][-1] == 5.0

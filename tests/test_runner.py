@@ -247,3 +247,29 @@ def test_execute_plan_needs_a_rig_for_an_open_device(tmp_path):
     dev.rig = None
     with pytest.raises(BadInput, match="no rig"):
         execute_plan(track_plan(load_protocol(None, "track"), "sine"), device=dev, runs_dir=tmp_path, controller=PController(4.0))
+
+
+def test_pacing_does_not_change_a_simulated_run(tmp_path):
+    proto = tmp_path / "short.toml"
+    proto.write_text(
+        'kind = "track"\nts = 0.001\ncontroller = "4"\n[approach]\nspeed_m_s = 0.2\nsettle_s = 0.05\n'
+        "[step]\noffset_m = 0.3\namplitude_m = 0.02\nduration_s = 0.3\n"
+    )
+    runs = [run_track("step", device="sim", runs_dir=tmp_path / str(rt), seed=9, realtime=rt, protocol=proto)
+            for rt in (False, True)]
+    virtual, paced = (open_run(r.path).signals for r in runs)
+    for name in ("t", "reference", "position", "valve", "p1", "p2"):
+        np.testing.assert_array_equal(virtual[name], paced[name])
+    assert np.isnan(virtual["lateness"]).all() and np.isfinite(paced["lateness"][1:-1]).all()
+
+
+def test_record_test_window_matches_the_metrics(tmp_path):
+    from pservo.analysis.metrics import error_metrics
+
+    result = _track(tmp_path, Integrator(x0=0.3), PController(4.0), ref="sine", amplitude=0.05, offset=0.3, duration=2.0)
+    rec = open_run(result.path)
+    i0, i1 = rec.test_window
+    assert i1 - i0 == 2001 and rec.signals["t"][i0] == pytest.approx(rec.attrs["test_window_s"][0])
+    s = rec.signals
+    again = error_metrics(s["t"][i0:i1], s["reference"][i0:i1], s["position"][i0:i1])
+    assert again["ise"] == pytest.approx(rec.metrics["ise"], rel=1e-12)

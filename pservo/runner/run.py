@@ -110,40 +110,44 @@ def execute_plan(
     runs_dir = ensure_runs_dir(runs_dir)
     control = _controller(plan.controller if controller is None else controller, plan.ts)
     if isinstance(device, Device):
-        dev, owned = device, False
         rig = getattr(device, "rig", None)
         if rig is None:
             raise BadInput(f"the {device.kind} device has no rig (soft limits) to run against")
     else:
         rig = resolve_rig(rig_path, _device_kind(device))
-        check_plan(plan.reference, rig.limits, f"the {plan.kind} reference")  # before opening: nothing moves
-        from pservo.devices import open_device
+    check_plan(plan.reference, rig.limits, f"the {plan.kind} reference")  # before opening: nothing moves
+    # From here on Ctrl-C and SIGTERM follow the stopping rules, the device's closing included.
+    with stop_on_signals(StopRequest()) as stop:
+        if isinstance(device, Device):
+            dev, owned = device, False
+        else:
+            from pservo.devices import open_device
 
-        dev, owned = open_device(device, rig_path, seed, realtime=False), True
-    try:
-        check_plan(plan.reference, rig.limits, f"the {plan.kind} reference")
-        start = dev.read().position
-        check_start(start, rig.limits)
-        full = plan.with_approach(start)
-        check_plan(full.reference, rig.limits, "the approach to the start")
-        runfile = RunFile.create(
-            runs_dir,
-            plan.kind,
-            device=dev.describe(),
-            rig=_rig_json(rig),
-            protocol=full.description,
-            controller=control.describe(),
-            seed=seed,
-            command_line=command_line,
-            attrs={**full.attrs, "ts": full.ts},
-        )
-        monitor = SafetyMonitor(rig.limits, dev.valve.centre_v, full.ts)
-        paced = realtime or not dev.virtual_clock
-        with stop_on_signals(StopRequest()) as stop:
+            dev, owned = open_device(device, rig_path, seed, realtime=False), True
+        try:
+            start = dev.read().position
+            check_start(start, rig.limits)
+            full = plan.with_approach(start)
+            check_plan(full.reference, rig.limits, "the approach to the start")
+            if stop.requested:  # interrupted while the device opened: nothing recorded, nothing moved
+                raise KeyboardInterrupt(stop.reason)
+            runfile = RunFile.create(
+                runs_dir,
+                plan.kind,
+                device=dev.describe(),
+                rig=_rig_json(rig),
+                protocol=full.description,
+                controller=control.describe(),
+                seed=seed,
+                command_line=command_line,
+                attrs={**full.attrs, "ts": full.ts},
+            )
+            monitor = SafetyMonitor(rig.limits, dev.valve.centre_v, full.ts)
+            paced = realtime or not dev.virtual_clock
             outcome = run_loop(full, dev, control, runfile, monitor, stop, paced=paced, progress=progress, finish=finish)
-    finally:
-        if owned:
-            dev.close()
+        finally:
+            if owned:
+                dev.close()
     summary = {
         "samples": outcome.samples,
         "duration_s": outcome.samples * full.ts,

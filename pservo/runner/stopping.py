@@ -19,8 +19,9 @@ import threading
 from contextlib import contextmanager
 
 
-class HurryStop(BaseException):
-    """A second interrupt: stop now (BaseException so that no ``except Exception`` swallows it)."""
+class HurryStop(KeyboardInterrupt):
+    """A second interrupt: stop now. A KeyboardInterrupt, so that no ``except
+    Exception`` swallows it and the CLI reports it as an interruption."""
 
 
 class StopRequest:

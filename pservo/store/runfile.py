@@ -372,6 +372,15 @@ class RunRecord:
         t = self.signals.get("t", np.empty(0))
         return float(np.median(np.diff(t))) if t.size > 1 else math.nan
 
+    @property
+    def test_window(self) -> tuple[int, int]:
+        """The samples [start, stop) the metrics are over (the whole record if not given)."""
+        window = self.attrs.get("test_window_samples")
+        n = self.signals.get("t", np.empty(0)).size
+        if isinstance(window, list) and len(window) == 2:
+            return int(window[0]), min(int(window[1]), n)
+        return 0, n
+
     def events_with(self, code: str) -> list[tuple[float, str, str]]:
         return [e for e in self.events if e[1] == code]
 
