@@ -19,6 +19,8 @@ from click.testing import CliRunner
 from pservo.cli.main import cli
 from pservo.devices.can import EmulatorProcess
 from pservo.errors import DeviceError
+from pservo.runner import run_track
+from pservo.store.runfile import open_run
 from pservo.paths import calibration, calibrations_dir
 
 
@@ -133,3 +135,18 @@ def test_emulate_ctrl_c_exits_0_with_the_valve_centred(tmp_path):
             proc.communicate()
     assert proc.returncode == 0, err
     assert "valve centred" in err
+
+
+def test_track_over_can_to_a_separate_emulator_process(tmp_path):
+    """The production path: --device can (open_device -> the CAN device, free-running)
+    and the emulator in its own process over udp_multicast."""
+    protocol = tmp_path / "track.toml"
+    protocol.write_text('kind = "track"\nts = 0.001\ncontroller = "4"\n[approach]\nspeed_m_s = 0.2\nsettle_s = 0.01\n'
+                        '[step]\noffset_m = 0.3\namplitude_m = 0.05\nduration_s = 0.5\n')
+    with EmulatorProcess(udp_rig(tmp_path, "dbc"), seed=4) as emulator:
+        result = run_track("step", device="can", rig_path=emulator.rig_path, runs_dir=tmp_path / "runs", seed=4, protocol=protocol)
+    assert result.status == "complete", result.reason
+    # P loop 4 V/m on the sim: t63 about 0.12 s, so after 0.5 s the 5 cm step is mostly done
+    y = open_run(result.path).signals["position"]
+    assert 0.335 < y[-2] < 0.36
+    assert emulator.returncode == 0

@@ -142,3 +142,16 @@ def test_check_commands_nothing_but_centre(mode):
     assert plant.read().position == 0.3  # nothing moved
     assert report.position_m[1] == pytest.approx(0.3, abs=1e-5)
     assert report.valve_v == CENTRE and report.age_max_s < 0.05
+
+
+def test_malformed_frames_with_our_ids_are_counted_and_skipped():
+    rig = can_rig("dbc", "free")
+    with served(rig, plant=RampPlant()) as (emulator, device):
+        other = can.Bus(interface="virtual", channel=rig.raw["can"]["channel"])
+        try:
+            for _ in range(3):  # an AI_FRAME id with 2 bytes instead of 7
+                other.send(can.Message(arbitration_id=0x190, data=[0xFF, 0xFF], is_extended_id=False))
+            assert wait_until(lambda: device.read() is not None and device.stats["malformed"] == 3, 1.0)
+        finally:
+            other.shutdown()
+        assert device.read().position == pytest.approx(0.3, abs=POSITION_LSB["dbc"])
