@@ -24,7 +24,10 @@ Methods (all on w = log s, so that the principal sheet is the strip
   over the rectangle (vectorised), polished to machine precision, de-duplicated,
   and checked against the argument-principle count (denser seeds if short).
   Accuracy: relative residual |D(p)| / sum |a_k p^alpha_k| <= 1e-13 for simple
-  zeros.
+  zeros.  Zeros within 0.05 rad of the negative real axis (a slow, nearly real
+  pole of a loop whose low-frequency terms are integer) are not listed: they
+  are stable, the counting boundary cannot pass near them, and the inversion
+  contour of :mod:`pservo.fractional.timeresp` encloses them anyway.
 * :func:`matignon`: the commensurate test, with q found as the largest 1/m,
   m <= 1000, of which every exponent is an integer multiple (to 1e-9).
 """
@@ -121,8 +124,8 @@ def count_zeros(terms: Terms, phi: float = math.pi) -> int:
         steps = np.angle(g[1:] / g[:-1])
         if np.max(np.abs(steps)) < 0.5:
             return int(round(np.sum(steps) / (2 * math.pi)))
-        if n > 2**22:
-            raise RunFailed("argument principle did not resolve the phase of the characteristic function")
+        if n >= 2**16:
+            raise RunFailed(f"a pole lies on or near the boundary |arg s| = {phi:g} of the counting region")
         n *= 4
 
 
@@ -140,11 +143,24 @@ def _newton_w(a, alpha, w, iterations=80):
     return w
 
 
+#: Zeros closer than this (rad) to the negative real axis are not located:
+#: they are stable, and enclosed by the Laplace-inversion contour.
+CUT_MARGINS = (0.05, 0.07, 0.1)
+
+
 def _fo_zeros(terms: Terms) -> np.ndarray:
     a, alpha, _ = _shifted(terms)
     if len(a) < 2:
         return np.zeros(0, dtype=complex)
-    expected = count_zeros(terms)
+    for margin in CUT_MARGINS:  # the counting boundary must not pass through a zero
+        try:
+            phi = math.pi - margin
+            expected = count_zeros(terms, phi)
+            break
+        except RunFailed:
+            continue
+    else:
+        raise RunFailed("poles cluster near the negative real axis; cannot count them")
     if expected == 0:
         return np.zeros(0, dtype=complex)
     r_lo, r_hi = zero_bounds(terms)
@@ -152,10 +168,10 @@ def _fo_zeros(terms: Terms) -> np.ndarray:
     for density in (4, 12, 36):
         nu = max(8, int((u1 - u0) * density))
         nv = max(12, 3 * density)
-        uu, vv = np.meshgrid(np.linspace(u0, u1, nu), np.linspace(-math.pi, math.pi, nv)[1:-1])
+        uu, vv = np.meshgrid(np.linspace(u0, u1, nu), np.linspace(-phi, phi, nv))
         w = _newton_w(a, alpha, (uu + 1j * vv).ravel())
         g, _, scale = _g(a, alpha, w)
-        good = (np.abs(g) <= 1e-10 * scale) & (np.abs(w.imag) < math.pi)
+        good = (np.abs(g) <= 1e-10 * scale) & (np.abs(w.imag) < phi)
         found: list[complex] = []
         for z in w[good]:
             if all(abs(z - f) > 1e-7 * max(1.0, abs(f)) for f in found):
