@@ -225,3 +225,15 @@ def test_shipped_eds_is_a_cia401_node_consistent_with_its_rig():
     assert od[0x6443][1].default == 1  # error mode: go to the error value
     assert od[0x1800][1].default == 0x185 and od[0x1400][1].default == 0x205  # $NODEID + 0x180 / 0x200
     assert od[0x1017].default == round(rig.raw["can"]["heartbeat_period_s"] * 1000)  # ms
+
+
+def test_dbc_extended_frame_ids_are_sent_as_extended(tmp_path):
+    text = calibration("can/analog-io-node.dbc").read_text()
+    # DBC marks a 29-bit id by setting bit 31 of the id: 0x80000210 = extended 0x210
+    path = tmp_path / "ext.dbc"
+    path.write_text(text.replace("BO_ 528 VALVE_CMD", f"BO_ {0x80000210} VALVE_CMD"))
+    rig = can_rig("dbc")
+    layout = layout_of(with_can(rig, dbc={**rig.raw["can"]["dbc"], "file": str(path)}))
+    cmd = layout.command_frame(5.0)
+    assert cmd.arbitration_id == 0x210 and cmd.is_extended_id
+    assert not layout.sensor_frame({"position": 0.3}).is_extended_id

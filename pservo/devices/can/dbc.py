@@ -100,11 +100,9 @@ class DbcLayout(Layout):
                 lo = raw_lo if s.minimum is None else max(raw_lo, s.minimum)
                 hi = raw_hi if s.maximum is None else min(raw_hi, s.maximum)
                 self._ranges[(msg.name, s.name)] = (lo, hi)
-        self._register(self.command.frame_id, "command")
-        self._register(self.sensors.frame_id, "sensors")
-        for msg, kind in ((self.sync, "sync"), (self.control, "start"), (self.status, "heartbeat")):
+        for msg, kind in ((self.command, "command"), (self.sensors, "sensors"), (self.sync, "sync"), (self.control, "start"), (self.status, "heartbeat")):
             if msg is not None:
-                self._register(msg.frame_id, kind)
+                self._register(msg.frame_id, kind, extended=msg.is_extended_frame)
 
     # encoding helpers ----------------------------------------------------------
     def _encode(self, msg, values: dict) -> bytes:

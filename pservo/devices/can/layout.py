@@ -67,11 +67,14 @@ class Layout(ABC):
         #: the sensor quantities this rig measures (position, and p1/p2 if mapped)
         self.sensor_quantities = tuple(q for q in SENSORS if q in self.signals)
         self._kinds: dict[int, str] = {}  # arbitration id -> frame kind, filled by subclasses
+        self._extended: set[int] = set()  # ids sent as 29-bit (extended) frames
 
     # ids -------------------------------------------------------------------
-    def _register(self, frame_id: int | None, kind: str) -> None:
+    def _register(self, frame_id: int | None, kind: str, extended: bool = False) -> None:
         if frame_id is None:
             return
+        if extended or frame_id > 0x7FF:
+            self._extended.add(frame_id)
         if frame_id in self._kinds and self._kinds[frame_id] != kind:
             raise BadInput(f"{self.config.where} [can]: frame id {frame_id:#x} used for both {self._kinds[frame_id]} and {kind}")
         self._kinds[frame_id] = kind
@@ -145,7 +148,7 @@ class Layout(ABC):
     def _message(self, frame_id: int | None, data: bytes) -> can.Message:
         if frame_id is None:
             raise RuntimeError(f"layout {self.name} has no such frame")  # callers check has_sync/has_start
-        return can.Message(arbitration_id=frame_id, data=data, is_extended_id=frame_id > 0x7FF)
+        return can.Message(arbitration_id=frame_id, data=data, is_extended_id=frame_id in self._extended)
 
     # hooks -------------------------------------------------------------------
     @abstractmethod
