@@ -6,7 +6,9 @@ C_FO(jw), and the cost of one ``update`` in CPython, per implementation.
 Accuracy: the paper's C_FO(s) = 7.609 + 29.365 s^-0.011 + 0.799 s^1.134 at
 ts = 1 ms, worst magnitude (dB) and phase (deg) error from 0.1 to 300 rad/s
 (1000 log-spaced points); goal (issue 3) 0.1 dB and 0.5 deg. "Nyquist gain"
-is |C(z = -1)| over |C_FO(j pi/ts)|: the price paid above the band.
+is |C(z = -1)| over |C_FO(j pi/ts)|, and "noise V rms" the command's rms for
+white measurement noise of 0.01 mm rms (the paper's sensor accuracy), the
+rms of |C(e^{jw ts})| over [0, pi/ts] times 1e-5 m: the price paid above the band.
 
 Cost: median of 200 blocks of 50 updates each, after 1 s and after 100 s of
 samples (1,000 and 100,000 updates); goal median <= 3 us and the same at 100 s.
@@ -22,6 +24,7 @@ continuous loop, unit step, over [0, 1.4] s; goal gap <= 0.02.
 from __future__ import annotations
 
 import math
+import os
 import statistics
 import sys
 import time
@@ -58,7 +61,11 @@ def ideal(w):
 def accuracy_table() -> None:
     w = np.logspace(-1, math.log10(300.0), 1000)
     print("Accuracy of the discrete FOPID at ts = 1 ms, 0.1..300 rad/s (goal 0.1 dB, 0.5 deg)")
-    print(f"{'implementation':38s} {'states':>6s} {'max dB':>8s} {'max deg':>8s} {'Nyquist gain':>12s} {'design s':>9s}")
+    print(
+        f"{'implementation':38s} {'states':>6s} {'max dB':>8s} {'max deg':>8s} {'Nyquist gain':>12s} "
+        f"{'noise V rms':>11s} {'design s':>9s}"
+    )
+    w_all = np.linspace(1e-3, math.pi / TS, 20001)
     for label, impl in CASES:
         design_operator.cache_clear()
         t0 = time.perf_counter()
@@ -70,8 +77,9 @@ def accuracy_table() -> None:
         ph = np.max(np.abs(np.degrees(np.angle(ratio))))
         wn = np.array([math.pi / TS * (1 - 1e-9)])
         nyq = abs(c.discrete_freqresp(wn)[0]) / abs(ideal(wn)[0])
+        noise = math.sqrt(np.mean(np.abs(c.discrete_freqresp(w_all)) ** 2)) * 1e-5
         states = c.describe()["states"] if impl.memory != 0 else "grows"
-        print(f"{label:38s} {states!s:>6s} {mag:8.4f} {ph:8.3f} {nyq:12.2f} {t_design:9.3f}")
+        print(f"{label:38s} {states!s:>6s} {mag:8.4f} {ph:8.3f} {nyq:12.2f} {noise:11.3f} {t_design:9.3f}")
     c = load_controller("pid")
     ratio = c.discrete_freqresp(w) / (6.786 + 0.07022 / (1j * w) + 0.0216 * 1j * w)
     print(
@@ -106,7 +114,8 @@ def _median_update_us(c, history: int, preload_gl: bool = False) -> float:
 
 
 def cost_table() -> None:
-    print("Cost of one update in CPython (median of blocks; goal <= 3 us, constant)")
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"Cost of one update in CPython (median of blocks; goal <= 3 us, constant); load average {load:.1f} on {os.cpu_count()} CPUs")
     print(f"{'implementation':38s} {'after 1 s':>10s} {'after 100 s':>12s}")
     rows = [
         ("fopid fit order 8 (default)", Implementation(), False),

@@ -273,3 +273,28 @@ def test_sampled_loop_follows_the_ideal_loop():
         gaps[ts] = np.max(np.abs(_sampled_unit_step(c, step) - ideal))
     assert gaps[1e-3] <= 0.0205
     assert gaps[5e-4] <= 0.55 * gaps[1e-3]
+
+
+def test_non_finite_input_stops_instead_of_commanding_nan():
+    from pservo.errors import RunFailed
+
+    c = load_controller("fopid")
+    c.reset()
+    u0 = c.update(0.1, 0.0)
+    for bad in (float("nan"), float("inf")):
+        with pytest.raises(RunFailed):
+            c.update(0.1, bad)
+    again = load_controller("fopid")
+    again.reset()
+    again.update(0.1, 0.0)
+    assert c.update(0.1, 0.0) == again.update(0.1, 0.0)  # states untouched by the refused samples
+    assert math.isfinite(u0)
+
+
+def test_describe_is_json():
+    import json
+
+    for spec in ("pid", "fopid", "4", "1+0.5*s^-0.5+0.2*s^-1.2"):
+        data = json.loads(json.dumps(load_controller(spec).describe()))
+        assert data["ts"] == 1e-3
+        assert "implementation" in data and "expression" in data

@@ -70,7 +70,7 @@ class Implementation:
             if self.w_high >= math.pi / ts:
                 raise BadInput(
                     f"implementation band top w_high = {self.w_high:g} rad/s is not under the Nyquist frequency "
-                    f"{math.pi / ts:g} rad/s for ts = {ts:g} s"
+                    f"{math.pi / ts:g} rad/s for ts = {ts:g} s (lower w_high or the sample time)"
                 )
         if self.derivative_filter < 0:
             raise BadInput(f"derivative_filter must be >= 0 rad/s (0 = none), got {self.derivative_filter}")

@@ -14,9 +14,13 @@ Methods (``[implementation] method``):
   [w_low, w_high] (:func:`pservo.fractional.approx.fit_power`), the gain above
   the band capped at ``high_gain_cap`` times |(jw)^a| up to Nyquist. For
   a <= -1 a trapezoidal accumulator (exact Tustin integral) carries the -1.
-  Measured at ts = 1 ms on [0.1, 300] rad/s with order 8: s^1.134 within
-  0.016 dB / 0.19 deg, s^-0.011 within 0.0004 dB / 0.006 deg; the paper's
-  FOPID within the issue's 0.1 dB / 0.5 deg (bench/controller.py).
+  Measured at ts = 1 ms on [0.1, 300] rad/s with the defaults (order 8,
+  tolerances 0.02 dB / 0.2 deg, cap 4): s^1.134 with 8 states within
+  0.016 dB / 0.19 deg, s^-0.011 with 5 states within 0.011 dB / 0.035 deg;
+  the paper's whole C_FO(z) within 0.014 dB / 0.19 deg of C_FO(jw), against
+  2.3 dB / 16 deg for Oustaloup and 0.15 dB / 9.8 deg for Grunwald-Letnikov
+  (bench/controller.py). The cap trades accuracy for noise: cap 2 gives
+  0.035 dB / 0.39 deg and 38 % less noise gain.
 * ``oustaloup`` / ``refined-oustaloup``: the continuous approximation over
   [w_low, w_high] with ``order`` zero/pole pairs (refined: + 2), mapped by
   Tustin prewarped at w_high. The integer part of an order in (1, 2) is a

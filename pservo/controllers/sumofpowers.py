@@ -17,6 +17,9 @@ its first input held constant (no derivative kick), and the first integral
 term is set so that the total equals ``output``. ``reset()`` without a
 measurement starts from zero states.
 
+A non-finite reference or measurement raises RunFailed (the states are left
+untouched), so that the runner stops the run instead of commanding NaN.
+
 Cost: construction is cheap (parameters only); the operator coefficients are
 designed on first use and cached per (order, ts, implementation), so changing
 gains never redesigns. ``update`` costs a fixed number of float operations.
@@ -31,6 +34,7 @@ import numpy as np
 from pservo.controllers.base import Controller
 from pservo.controllers.params import ControllerParams
 from pservo.controllers.realise import OperatorState, design_operator
+from pservo.errors import RunFailed
 from pservo.fractional import FOTF
 
 
@@ -102,6 +106,8 @@ class SumOfPowersController(Controller):
         if self._ints is None:
             self._build()
         e = reference - measurement
+        if e - e != 0.0:  # NaN or infinite: never let it reach the states or the valve
+            raise RunFailed(f"controller input is not finite (reference {reference}, measurement {measurement})")
         if self._pending is not None:
             self._bumpless(e, measurement)
         x_d = -measurement if self._on_measurement else e
