@@ -237,3 +237,11 @@ def test_dbc_extended_frame_ids_are_sent_as_extended(tmp_path):
     cmd = layout.command_frame(5.0)
     assert cmd.arbitration_id == 0x210 and cmd.is_extended_id
     assert not layout.sensor_frame({"position": 0.3}).is_extended_id
+
+
+def test_same_number_in_the_other_id_format_is_not_ours():
+    layout = layout_of(can_rig("dbc"))
+    standard = layout.command_frame(6.0)
+    extended = can.Message(arbitration_id=standard.arbitration_id, data=standard.data, is_extended_id=True)
+    assert layout.classify(standard).kind == "command"
+    assert layout.classify(extended) is None

@@ -123,8 +123,8 @@ class Layout(ABC):
         if msg.is_remote_frame:
             return None
         kind = self._kinds.get(msg.arbitration_id)
-        if kind is None:
-            return None
+        if kind is None or msg.is_extended_id != (msg.arbitration_id in self._extended):
+            return None  # not ours: another id, or the same number in the other id format
         data = bytes(msg.data)
         try:
             if kind == "command":
