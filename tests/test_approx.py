@@ -163,3 +163,12 @@ def test_vector_fitting_refuses_improper_systems():
 
     with pytest.raises(BadInput):
         approximate_system(parse("s^1.5+1"), 0.1, 100.0, 6)
+
+
+def test_discrete_state_space_matches_scipy_zpk():
+    f = fit_power(1.134, 0.1, 300.0, 8, 1e-3)
+    A, B, C, D = f.statespace()
+    w = np.logspace(-1, 3, 40)
+    z = np.exp(1j * w * 1e-3)
+    hss = np.array([(C @ np.linalg.solve(zk * np.eye(len(A)) - A, B) + D)[0, 0] for zk in z])
+    assert np.max(np.abs(hss / scipy_disc(f, w) - 1)) < 1e-6

@@ -120,3 +120,17 @@ def test_export_refuses_bad_names_and_full_memory(tmp_path):
     )
     with pytest.raises(BadInput):
         generate_c(full)
+
+
+def test_cli_export_controller(tmp_path):
+    from click.testing import CliRunner
+
+    from pservo.cli.main import cli
+
+    runner = CliRunner()
+    result = runner.invoke(cli, ["export-controller", "fopid", "--format", "c", "-o", str(tmp_path), "--precision", "float"])
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "pservo_ctrl.h").is_file() and (tmp_path / "pservo_ctrl.c").is_file()
+    assert "typedef float pservo_ctrl_real;" in (tmp_path / "pservo_ctrl.h").read_text()
+    bad = runner.invoke(cli, ["export-controller", str(tmp_path / "missing.toml"), "-o", str(tmp_path)])
+    assert bad.exit_code == 2

@@ -176,7 +176,10 @@ class RationalApprox:
         sec_c, sec_d = [], []
         for i, p in enumerate(poles):
             if i < len(zeros):
-                sec_c.append(p - zeros[i])
+                if self.ts is not None:  # p - q = (1 - q) - (1 - p), without cancellation near z = 1
+                    sec_c.append(float(self.one_minus_zeros[i] - self.one_minus_poles[i]))
+                else:
+                    sec_c.append(p - zeros[i])
                 sec_d.append(1.0)
             else:
                 sec_c.append(1.0)
