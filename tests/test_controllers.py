@@ -298,3 +298,27 @@ def test_describe_is_json():
         data = json.loads(json.dumps(load_controller(spec).describe()))
         assert data["ts"] == 1e-3
         assert "implementation" in data and "expression" in data
+
+
+def test_oustaloup_method_is_the_prewarped_tustin_map_of_the_continuous_design():
+    from pservo.fractional.approx import oustaloup
+
+    ts, impl = 1e-3, Implementation(method="oustaloup", order=9, w_low=0.1, w_high=300.0)
+    c = SumOfPowersController(ControllerParams(type="fopid", kd=1.0, mu=0.5, implementation=impl))
+    cont = oustaloup(0.5, 0.1, 300.0, 9)
+    w = np.logspace(-1, 3, 50)
+    k = 300.0 / math.tan(300.0 * ts / 2)
+    expected = sig.freqs_zpk(cont.zeros, cont.poles, cont.gain, worN=k * np.tan(w * ts / 2))[1]
+    assert np.max(np.abs(c.discrete_freqresp(w) / expected - 1)) < 1e-9
+
+
+def test_derivative_filter_multiplies_by_a_tustin_first_order_roll_off():
+    ts, wf = 1e-3, 1000.0
+    base = ControllerParams(type="fopid", kd=0.799, mu=1.134)
+    plain = SumOfPowersController(base)
+    filt = SumOfPowersController(base.replace(implementation=Implementation(derivative_filter=wf)))
+    fs = wf / (2 * math.tan(wf * ts / 2))  # prewarped at the corner
+    bz, az = sig.bilinear([wf], [1.0, wf], fs)
+    w = np.logspace(-1, 3, 40)
+    roll = sig.freqz(bz, az, worN=w * ts)[1]
+    assert np.max(np.abs(filt.discrete_freqresp(w) / (plain.discrete_freqresp(w) * roll) - 1)) < 1e-9
