@@ -2,7 +2,7 @@
 sim and model:SPEC, the path alone on stdout, reproducible signals for one
 seed, and bad input as exit 2 with one line and no file left behind."""
 
-import os
+import uuid
 from pathlib import Path
 
 import numpy as np
@@ -112,28 +112,32 @@ def test_unwritable_runs_folder_exits_2(tmp_path):
 
 
 def _can_rig(tmp_path) -> Path:
-    """The shipped CAN rig on a multicast group of this test's own (no cross-talk
-    with other runs), in lockstep mode: the node steps its plant once per SYNC, so
-    the run does not depend on how busy this shared machine is."""
+    """The shipped CAN rig (DBC layout) on a private in-process python-can
+    ``virtual`` bus, in lockstep mode: the node steps its plant once per SYNC,
+    so the run does not depend on how busy this shared machine is. (The
+    separate-process emulator over udp_multicast is what bench/loop_timing.py runs.)"""
     from pservo.paths import calibrations_dir
 
     base = calibrations_dir() / "laski"
     text = (base / "rig-can-dbc.toml").read_text()
-    group = f"239.74.164.{10 + os.getpid() % 200}"
-    text = text.replace('channel = "239.74.163.2"', f'channel = "{group}"')
-    text = text.replace('file = "../can/analog-io-node.dbc"', f'file = "{(base / "../can/analog-io-node.dbc").resolve()}"')
-    text = text.replace('mode = "free"', 'mode = "lockstep"')
-    assert group in text and str(calibrations_dir()) in text and "lockstep" in text
+    for old, new in (
+        ('interface = "udp_multicast"', 'interface = "virtual"'),
+        ('channel = "239.74.163.2"', f'channel = "h5-test-{uuid.uuid4().hex}"'),
+        ('mode = "free"', 'mode = "lockstep"'),
+        ('file = "../can/analog-io-node.dbc"', f'file = "{(base / "../can/analog-io-node.dbc").resolve()}"'),
+    ):
+        assert old in text
+        text = text.replace(old, new)
     path = tmp_path / "rig-can.toml"
     path.write_text(text)
     return path
 
 
 def test_every_acquisition_command_over_can_to_the_emulator(tmp_path):
-    pytest.importorskip("msgpack")
-    rig = _can_rig(tmp_path)
-    from pservo.devices.can.emulator import EmulatorProcess
+    from pservo.devices.can import Emulator
+    from pservo.store.rigfile import resolve_rig
 
+    rig = _can_rig(tmp_path)
     steps = tmp_path / "steps.toml"
     steps.write_text(
         'kind = "identify-step"\nts = 0.001\ncontroller = "4"\n'
@@ -145,10 +149,11 @@ def test_every_acquisition_command_over_can_to_the_emulator(tmp_path):
         ["identify", "step", "--protocol", str(steps)],
         ["identify", "dft", "--period", "0.2", "--m", "1"],
     ]
-    with EmulatorProcess(rig, seed=1, args=("--duration", "120")):
+    with Emulator(resolve_rig(rig, "can"), seed=1) as emulator:
         for args in commands:
             result, runs = _run(tmp_path, "--rig", str(rig), *args, device="can")
             assert result.exit_code == 0, (args, result.output)
+    assert emulator.error is None
     records = [open_run(p) for p in _files(runs)]
     assert sorted(r.kind for r in records) == ["identify-dft", "identify-step", "track", "warmup"]
     for rec in records:
@@ -156,3 +161,4 @@ def test_every_acquisition_command_over_can_to_the_emulator(tmp_path):
         late = rec.signals["lateness"][1:-1]
         assert np.isfinite(late).all()  # a real device is always paced
         assert rec.signals["valve"][-1] == 5.0
+    assert emulator.valve_v == 5.0  # the node's valve output ends centred
