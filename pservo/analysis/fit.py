@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import optimize, signal
 
-from pservo.analysis.dft import Harmonics, periodic_response, zoh_factor
+from pservo.analysis.dft import Harmonics, odd_harmonics, periodic_response, zoh_factor
 from pservo.errors import BadInput, RunFailed
 from pservo.fractional import FOTF, parse
 
@@ -300,3 +300,128 @@ def _fo_unstable_zeros(T1: float, q1: float, T2: float, q2: float) -> int:
     change = dphi[-1] - dphi[0]  # -> q1 pi / 2 for a stable D
     zeros = (q1 * np.pi / 2 - change) / np.pi
     return max(int(round(zeros)), 0)
+
+
+# ---------------------------------------------------------------------------
+# from run records to model files
+# ---------------------------------------------------------------------------
+
+#: The run kind each method needs.
+RUN_KIND = {"tf3": "identify-step", "int": "identify-dft", "fo": "identify-dft"}
+
+
+def valve_centre(record) -> float:
+    """The valve centre (V) of the run's device (5 V if the record does not say)."""
+    for key in ("device", "rig"):
+        desc = record.attrs.get(key)
+        if isinstance(desc, dict):
+            valve = desc.get("valve")
+            if isinstance(valve, dict) and "centre_v" in valve:
+                return float(valve["centre_v"])
+    return 5.0
+
+
+def check_record(record, kind: str | None = None) -> None:
+    """BadInput for a run of another kind, RunFailed for an interrupted or failed one."""
+    if kind is not None and record.kind != kind:
+        raise BadInput(f"{record.path} is a {record.kind or 'unknown'} run; this needs an {kind} run")
+    if record.interrupted:
+        raise RunFailed(f"{record.path} is an interrupted run (its writer died): not analysed")
+    if record.status != "complete":
+        why = f" ({record.reason})" if record.reason else ""
+        raise RunFailed(f"{record.path} is a {record.status} run{why}: not analysed")
+
+
+def _window(record) -> tuple[int, int]:
+    n = len(record.signals.get("t", ()))
+    w = record.attrs.get("test_window_samples")
+    if isinstance(w, (list, tuple)) and len(w) == 2:
+        return max(int(w[0]), 0), min(int(w[1]), n)
+    return 0, n
+
+
+def dft_record(record):
+    """(harmonics, u, y, ts): the analysed whole periods of an identify-dft run
+    (valve relative to centre, V; position, m) and their harmonics."""
+    dft = record.attrs.get("dft")
+    if not isinstance(dft, dict) or "samples_per_period" not in dft or "record_samples" not in dft:
+        raise BadInput(f"{record.path}: identify-dft run without its 'dft' description (period, record window)")
+    ts = record.ts
+    n_per = int(dft["samples_per_period"])
+    i0, i1 = (int(v) for v in dft["record_samples"])
+    sig = record.signals
+    if i1 > len(sig["t"]):
+        raise BadInput(f"{record.path}: the record window ends at sample {i1}, the file holds {len(sig['t'])}")
+    u = sig["valve"][i0:i1] - valve_centre(record)
+    y = sig["position"][i0:i1]
+    h = odd_harmonics(u, y, ts, n_per)
+    n = h.n_periods * n_per
+    return h, u[len(u) - n :], y[len(y) - n :], ts
+
+
+def fit_run(record, method: str) -> FitResult:
+    """Fit ``method`` (tf3, int, fo) to a run record (pservo.store.runfile.RunRecord)."""
+    if method not in METHODS:
+        raise BadInput(f"unknown model {method!r}: expected one of {', '.join(METHODS)}")
+    check_record(record, RUN_KIND[method])
+    if method == "tf3":
+        i0, i1 = _window(record)
+        sig = record.signals
+        result = fit_tf3(sig["reference"][i0:i1], sig["position"][i0:i1], record.ts)
+        result.extra.update(window=(i0, i1), t=sig["t"][i0:i1], reference=sig["reference"][i0:i1],
+                            position=sig["position"][i0:i1])
+        return result
+    h, u, y, ts = dft_record(record)
+    result = fit_int(h, ts, u, y)
+    if method == "fo":
+        result = fit_fo(h, ts, u, y, start=result)
+    result.extra.update(u=u, y=y, ts=ts)
+    return result
+
+
+def to_model(result: FitResult, source: str):
+    """The fit as a model file's content (pservo.store.modelfile.Model)."""
+    from pservo.store.modelfile import Model
+
+    closed = result.method == "tf3"
+    description = {
+        "tf3": "third-order model from step identification (set point -> position of the P loop)",
+        "int": "integer-order model from frequency identification (valve -> position)",
+        "fo": "fractional-order model from frequency identification (valve -> position)",
+    }[result.method]
+    parameters = {name: float(v) for name, v in result.parameters.items()}
+    parameters.update({f"{name}_sigma": float(v) for name, v in result.uncertainties.items()})
+    fit = {"source": str(source), "method": result.method, "J": float(result.J),
+           "fit_percent": float(result.fit_percent), "points": int(result.n_points)}
+    if "harmonics" in result.extra:
+        h = result.extra["harmonics"]
+        fit["harmonics"] = [int(k) for k in h.k]
+        fit["period_s"] = float(h.period_s)
+        fit["periods"] = int(h.n_periods)
+    return Model(
+        tf=parse(result.expression),
+        expression=result.expression,
+        description=f"pservo fit: {description}",
+        input={"name": "reference", "unit": "m"} if closed else {"name": "valve", "unit": "V"},
+        output={"name": "position", "unit": "m"},
+        parameters=parameters,
+        fit=fit,
+    )
+
+
+def fit_run_file(run_path, method: str, out_path=None):
+    """Read a run file, fit, write the model file (only once the fit succeeded).
+
+    Returns (result, model file path). Default output: ``<run>-<method>.toml``
+    beside the run."""
+    from pathlib import Path
+
+    from pservo.store.modelfile import save_model_file
+    from pservo.store.runfile import open_run
+
+    run_path = Path(run_path)
+    record = open_run(run_path)
+    result = fit_run(record, method)
+    out = Path(out_path) if out_path is not None else run_path.with_name(f"{run_path.stem}-{method}.toml")
+    save_model_file(out, to_model(result, run_path.name))
+    return result, out

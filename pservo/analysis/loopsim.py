@@ -9,19 +9,27 @@ The loop of the rig, at the controller's sample time ts:
     x_{n+1} = A x_n + B u_n
 
 Plant: a rational model is discretised exactly for a held input (matrix
-exponential; Van Loan, IEEE TAC 23, 1978). A fractional model is first
-replaced by its rational approximation over a band
-(:func:`pservo.fractional.approx.approximate_system`); :func:`plant_error`
-measures what that costs against the exact sampled step response.
+exponential; Van Loan, IEEE TAC 23, 1978). A fractional model keeps its exact
+sampled pulse response g_m (:func:`pservo.fractional.timeresp.zoh_pulse_response`)
+for lags m < ``NEAR_SAMPLES`` (direct sum), and beyond that a sum of decaying
+exponentials c_j e^{-l_j (m - L) ts} (l_0 = 0: the integrator), fitted by linear
+least squares to g over lags up to the horizon with rates log-spaced over
+[0.3 / horizon, 3 / (L ts)] (a completely monotone tail, once the resonance
+has died out, is well represented so: Beylkin and Monzon, Appl. Comput.
+Harmon. Anal. 28, 2010, 131-149). Each exponential is one recursive state.
+Measured for H_FO at ts = 1 ms over 30 s: unit-step response within 6e-7 m/V
+of the exact one (:func:`plant_error` measures it for any plant).
 
-Controller: s^-lambda (0 < lambda < 1) and the fractional part of s^mu are
-Oustaloup approximations (:func:`pservo.fractional.approx.oustaloup`, band
-``CONTROLLER_BAND``, ``CONTROLLER_STATES`` states); lambda = 1 and integer mu
-are exact. The derivative is rolled off by wf / (s + wf), wf = ``ROLL_OFF / ts``.
-Each filter is mapped to discrete time by the bilinear (Tustin) transform.
-Anti-windup: conditional integration (the integral state is held while the
-valve is saturated and the error would drive it further), as in
-Astrom and Hagglund, *Advanced PID Control*, ISA 2006, sec. 3.5.
+Controller: the real-time controller's own discrete operators
+(:func:`pservo.controllers.realise.design_operator`, for the implementation
+in its parameters), realised here as state spaces: the loop is the
+controller's linear part exactly; saturation to the controller's output
+limits (intersected with the loop's valve range) and anti-windup by
+conditional integration (the integral states are held while the command is
+beyond a limit and the error drives it further), as the real-time controller
+does (pservo.controllers.sumofpowers; Astrom and Hagglund, *Advanced PID
+Control*, ISA 2006, sec. 3.5). Derivative on the error (the paper's) or on
+the measurement.
 
 This is the tuner's model of the loop, not the runner's: it is used to search
 gains fast (a few ms per 14 s run, compiled with numba). The run on a
@@ -46,13 +54,12 @@ from numba import njit
 from pservo.errors import BadInput
 from pservo.fractional import FOTF
 
-#: Band (rad/s) and states of the Oustaloup approximations of s^-lambda and s^mu in the tuner.
-CONTROLLER_BAND = (1e-3, 1e3)
-CONTROLLER_STATES = 9
-#: Derivative roll-off corner wf = ROLL_OFF / ts (rad/s): 1000 rad/s at 1 ms.
-ROLL_OFF = 1.0
-#: Band (rad/s) of the rational approximation of a fractional plant.
-PLANT_BAND = (1e-3, 1e4)
+#: Lags (samples) of a fractional plant's pulse response summed directly.
+NEAR_SAMPLES = 500
+#: Exponentials of the fitted tail of a fractional plant's pulse response (plus the integrator).
+TAIL_TERMS = 12
+#: Horizon (s) of the tail fit; longer references refit it.
+HORIZON_S = 30.0
 
 
 @dataclass(frozen=True)
@@ -67,6 +74,16 @@ class Gains:
 
     def as_tuple(self) -> tuple[float, float, float, float, float]:
         return (self.kp, self.ki, self.kd, self.lam, self.mu)
+
+    def params(self, ts: float, u_min: float, u_max: float, implementation=None):
+        """As controller parameters (pservo.controllers.ControllerParams): type pid
+        when lam = mu = 1 and no implementation says otherwise, else fopid."""
+        from pservo.controllers import ControllerParams
+
+        kind = "pid" if (self.lam == 1.0 and self.mu == 1.0 and (implementation is None or implementation.method == "tustin")) else "fopid"
+        extra = {} if kind == "pid" else {"lam": self.lam, "mu": self.mu}
+        return ControllerParams(type=kind, kp=self.kp, ki=self.ki, kd=self.kd, ts=ts, u_min=u_min, u_max=u_max,
+                                implementation=implementation, **extra)
 
     def expression(self) -> str:
         def g(x):
@@ -101,83 +118,139 @@ def _zoh(a, b, c, d, ts) -> DiscreteSS:
     return DiscreteSS(np.ascontiguousarray(e[:n, :n]), np.ascontiguousarray(e[:n, n]), np.ascontiguousarray(c.reshape(-1)), float(np.squeeze(d)))
 
 
-def discretise_plant(tf: FOTF, ts: float) -> DiscreteSS:
-    """The plant (valve V -> position m) as a discrete state space for a held input.
+_EMPTY = DiscreteSS(np.zeros((0, 0)), np.zeros(0), np.zeros(0), 0.0)
+_NO_INPUT = np.zeros(0)
 
-    Rational models: exact. Fractional ones: the ZOH discretisation of
-    :func:`pservo.fractional.approx.approximate_system` over ``PLANT_BAND``."""
+
+@dataclass(frozen=True)
+class SampledPlant:
+    """y_n = C x_n + sum_{0<m<L} near[m] u_{n-m} + sum_j c_j z_j,n (see the module doc).
+
+    ``ss``: the exact state space (rational plants); ``near``, ``decay``
+    (e^{-l_j ts}), ``weight`` (c_j): the pulse-response form (fractional ones)."""
+
+    ss: DiscreteSS
+    near: np.ndarray
+    decay: np.ndarray
+    weight: np.ndarray
+    horizon: int  #: samples the tail was fitted over (0: exact at any length)
+
+
+def discretise_plant(tf: FOTF, ts: float, horizon_samples: int | None = None) -> SampledPlant:
+    """The plant (valve V -> position m) sampled for a held input; see the module doc."""
     if not (ts > 0 and math.isfinite(ts)):
         raise BadInput(f"sample time must be positive, not {ts}")
     if not tf.is_strictly_proper:
         raise BadInput(f"the plant {tf} must be strictly proper (no direct feed-through from valve to position)")
+    empty = np.zeros(0)
     if tf.is_integer_order:
         num, den = tf.num_den_polys()
         a, b, c, d = scipy.signal.tf2ss(num, den)
-        return _zoh(a, b, c, d, ts)
-    from pservo.fractional.approx import approximate_system
+        return SampledPlant(_zoh(a, b, c, d, ts), empty, empty, empty, 0)
+    from pservo.fractional.timeresp import zoh_pulse_response
 
-    approx = approximate_system(tf, *PLANT_BAND)
-    a, b, c, d = approx.statespace()
-    return _zoh(np.asarray(a, float), np.asarray(b, float), np.asarray(c, float), np.asarray(d, float), ts)
-
-
-def _bilinear_ss(zeros, poles, gain, ts, target: FOTF) -> DiscreteSS:
-    """Tustin map of a continuous zpk, realised as a cascade of first-order
-    sections (:meth:`RationalApprox.statespace`): a companion form of poles
-    clustered near z = 1 would be numerically unstable."""
-    from pservo.fractional.approx import RationalApprox
-
-    zd, pd, kd = scipy.signal.bilinear_zpk(zeros, poles, gain, 1.0 / ts)
-    if np.iscomplexobj(zd) and np.max(np.abs(np.imag(zd)), initial=0.0) > 0:
-        raise BadInput("complex roots in a controller approximation")
-    ra = RationalApprox(np.real(zd), np.real(pd), float(np.real(kd)), target, CONTROLLER_BAND[0], CONTROLLER_BAND[1], "tustin", ts=ts)
-    a, b, c, d = ra.statespace()
-    return DiscreteSS(np.ascontiguousarray(a, dtype=float), np.ascontiguousarray(b.reshape(-1), dtype=float),
-                      np.ascontiguousarray(c.reshape(-1), dtype=float), float(np.squeeze(d)))
+    n = int(horizon_samples or round(HORIZON_S / ts))
+    near_n = min(NEAR_SAMPLES, n // 2)
+    g = zoh_pulse_response(tf, n, ts)
+    lag = np.arange(near_n, n)
+    rates = np.r_[0.0, np.logspace(math.log10(0.3 / (n * ts)), math.log10(3.0 / (near_n * ts)), TAIL_TERMS)]
+    basis = np.exp(-np.outer((lag - near_n) * ts, rates))
+    weight, *_ = np.linalg.lstsq(basis, g[near_n:], rcond=None)
+    return SampledPlant(_EMPTY, np.ascontiguousarray(g[:near_n]), np.exp(-rates * ts), weight, n)
 
 
-def _power_roots(a: float) -> tuple[np.ndarray, np.ndarray, float]:
-    """Continuous zeros, poles, gain of s^a, |a| < 1 (Oustaloup), or exactly 1 for a = 0."""
-    if abs(a) < 1e-9:
-        return np.zeros(0), np.zeros(0), 1.0
-    from pservo.fractional.approx import oustaloup
+def plant_error(tf: FOTF, ts: float, plant: SampledPlant, n: int) -> float:
+    """Max |step response of ``plant`` - exact sampled step response| over n samples (m/V)."""
+    from pservo.fractional.timeresp import step_response
 
-    ap = oustaloup(a, *CONTROLLER_BAND, CONTROLLER_STATES)
-    return ap.zeros, ap.poles, ap.gain
-
-
-def integral_filter(lam: float, ts: float) -> DiscreteSS:
-    """Discrete s^-lam, 0 < lam <= 1 (lam = 1: the Tustin integrator)."""
-    if not (0 < lam <= 1):
-        raise BadInput(f"the integral order lambda must be in (0, 1], not {lam}")
-    if lam == 1.0:
-        return _bilinear_ss(np.zeros(0), np.array([0.0]), 1.0, ts, FOTF.s_power(-1.0))
-    z, p, k = _power_roots(-lam)
-    return _bilinear_ss(z, p, k, ts, FOTF.s_power(-lam))
+    u = np.ones(n)
+    y = _plant_response(plant, u)
+    exact = step_response(tf, ts * np.arange(n))
+    return float(np.max(np.abs(y - exact)))
 
 
-def derivative_filter(mu: float, ts: float) -> DiscreteSS:
-    """Discrete s^mu wf/(s + wf), 0 <= mu < 2, wf = ROLL_OFF / ts."""
-    if not (0 <= mu < 2):
-        raise BadInput(f"the derivative order mu must be in [0, 2), not {mu}")
-    whole = int(math.floor(mu))
-    frac = mu - whole
-    if frac > 0.5 and whole == 0:  # s^0.8 = s * s^-0.2: keeps |fraction| <= 1/2
-        whole, frac = 1, frac - 1.0
-    z, p, k = _power_roots(frac)
-    wf = ROLL_OFF / ts
-    zeros = np.r_[z, np.zeros(whole)]
-    poles = np.r_[p, -wf]
-    target = FOTF.s_power(mu) * FOTF(((wf, 0.0),), ((1.0, 1.0), (wf, 0.0)))
-    return _bilinear_ss(zeros, poles, k * wf, ts, target)
+def _plant_response(plant: SampledPlant, u: np.ndarray) -> np.ndarray:
+    """Open-loop response to a held input (for :func:`plant_error`): the loop kernel with no controller."""
+    y = np.empty_like(u)
+    uu = np.empty_like(u)
+    p = plant
+    _run_loop(p.ss.a, p.ss.b, p.ss.c, p.near, p.decay, p.weight, _EMPTY.a, _EMPTY.b, _EMPTY.c, 0.0,
+              _EMPTY.a, _EMPTY.b, _EMPTY.c, 0.0, 0.0, False, np.zeros_like(u), -np.inf, np.inf, y, uu, u)
+    return y
 
 
-@njit(cache=True, fastmath=False)
-def _run_loop(ap, bp, cp, ai, bi, ci, di, ad, bd, cd, dd, kp, ki, kd, r, u_min, u_max, y_out, u_out):
+def _series(first: DiscreteSS, second: DiscreteSS) -> DiscreteSS:
+    """second(first(u))."""
+    n1, n2 = first.order, second.order
+    a = np.zeros((n1 + n2, n1 + n2))
+    a[:n1, :n1] = first.a
+    a[n1:, :n1] = np.outer(second.b, first.c)
+    a[n1:, n1:] = second.a
+    b = np.r_[first.b, second.b * first.d]
+    c = np.r_[second.d * first.c, second.c]
+    return DiscreteSS(np.ascontiguousarray(a), b, c, second.d * first.d)
+
+
+def _parallel(parts: list[tuple[float, DiscreteSS]]) -> DiscreteSS:
+    """sum_i k_i sys_i(u)."""
+    n = sum(p.order for _, p in parts)
+    a = np.zeros((n, n))
+    b, c, d, i = np.zeros(n), np.zeros(n), 0.0, 0
+    for k, p in parts:
+        j = i + p.order
+        a[i:j, i:j], b[i:j], c[i:j] = p.a, p.b, k * p.c
+        d += k * p.d
+        i = j
+    return DiscreteSS(a, b, c, d)
+
+
+def operator_ss(design) -> DiscreteSS:
+    """The state space of H2's discrete operator design (pservo.controllers.realise.OperatorDesign):
+    its rational part as a cascade of first-order sections, then the trapezoidal
+    accumulator (x+ = x + ts u, y = x + ts/2 u) when it has one."""
+    if design.kind != "sections":
+        raise BadInput(f"the tuner simulates section realisations only, not {design.kind!r}")
+    if design.approx is not None:
+        a, b, c, d = design.approx.statespace()
+        ss = DiscreteSS(np.asarray(a, float), np.asarray(b, float).reshape(-1), np.asarray(c, float).reshape(-1), float(np.squeeze(d)))
+    else:
+        ss = DiscreteSS(np.zeros((0, 0)), np.zeros(0), np.zeros(0), float(design.gain))
+    if design.integrator:
+        ts = design.ts
+        ss = _series(ss, DiscreteSS(np.ones((1, 1)), np.array([ts]), np.array([1.0]), ts / 2.0))
+    return ss
+
+
+
+
+def controller_ss(params) -> tuple[float, DiscreteSS, DiscreteSS]:
+    """(kp, I, D) of a controller (pservo.controllers.ControllerParams): the
+    integral terms (negative orders) and the derivative terms (positive orders),
+    gains folded in, each as one discrete state space, exactly as the real-time
+    controller designs them (pservo.controllers.realise.design_operator)."""
+    from pservo.controllers.realise import design_operator
+
+    terms = params.power_terms()
+    kp = math.fsum(k for k, a in terms if a == 0.0)
+    impl = params.implementation
+    ints = [(k, operator_ss(design_operator(a, params.ts, impl))) for k, a in terms if a < 0]
+    ders = [(k, operator_ss(design_operator(a, params.ts, impl))) for k, a in terms if a > 0]
+    return kp, (_parallel(ints) if ints else _EMPTY), (_parallel(ders) if ders else _EMPTY)
+
+
+@njit(cache=True)
+def _run_loop(ap, bp, cp, near, decay, weight, ai, bi, ci, di, ad, bd, cd, dd, kp, on_measurement, r, u_min, u_max,
+              y_out, u_out, u_open):
+    """The loop (module doc); returns sum e_n^2. With u_open of the length of r,
+    the command is u_open (open loop, for plant_error); else the controller's."""
     npl = ap.shape[0]
+    nnear = near.shape[0]
+    nt = decay.shape[0]
     ni = ai.shape[0]
     nd = ad.shape[0]
+    open_loop = u_open.shape[0] == r.shape[0]
     xp = np.zeros(npl)
+    z = np.zeros(nt)
     xi = np.zeros(ni)
     xd = np.zeros(nd)
     tmp_p = np.zeros(npl)
@@ -188,37 +261,46 @@ def _run_loop(ap, bp, cp, ai, bi, ci, di, ad, bd, cd, dd, kp, ki, kd, r, u_min, 
         y = 0.0
         for j in range(npl):
             y += cp[j] * xp[j]
+        for m in range(1, min(nnear, n + 1)):
+            y += near[m] * u_out[n - m]
+        for j in range(nt):
+            y += weight[j] * z[j]
         e = r[n] - y
-        yi = di * e
-        for j in range(ni):
-            yi += ci[j] * xi[j]
-        yd = dd * e
-        for j in range(nd):
-            yd += cd[j] * xd[j]
-        v = kp * e + ki * yi + kd * yd
-        u = v
-        if u > u_max:
-            u = u_max
-        elif u < u_min:
-            u = u_min
-        sq += e * e
         y_out[n] = y
+        sq += e * e
+        if open_loop:
+            u = u_open[n]
+            v = u
+        else:
+            yi = di * e
+            for j in range(ni):
+                yi += ci[j] * xi[j]
+            ed = -y if on_measurement else e
+            yd = dd * ed
+            for j in range(nd):
+                yd += cd[j] * xd[j]
+            v = kp * e + yi + yd
+            u = v
+            if u > u_max:
+                u = u_max
+            elif u < u_min:
+                u = u_min
+            if not ((v > u_max and e > 0.0) or (v < u_min and e < 0.0)):
+                for j in range(ni):
+                    acc = bi[j] * e
+                    for m in range(ni):
+                        acc += ai[j, m] * xi[m]
+                    tmp_i[j] = acc
+                for j in range(ni):
+                    xi[j] = tmp_i[j]
+            for j in range(nd):
+                acc = bd[j] * ed
+                for m in range(nd):
+                    acc += ad[j, m] * xd[m]
+                tmp_d[j] = acc
+            for j in range(nd):
+                xd[j] = tmp_d[j]
         u_out[n] = u
-        if not ((v > u_max and e > 0.0) or (v < u_min and e < 0.0)):
-            for j in range(ni):
-                acc = bi[j] * e
-                for m in range(ni):
-                    acc += ai[j, m] * xi[m]
-                tmp_i[j] = acc
-            for j in range(ni):
-                xi[j] = tmp_i[j]
-        for j in range(nd):
-            acc = bd[j] * e
-            for m in range(nd):
-                acc += ad[j, m] * xd[m]
-            tmp_d[j] = acc
-        for j in range(nd):
-            xd[j] = tmp_d[j]
         for j in range(npl):
             acc = bp[j] * u
             for m in range(npl):
@@ -226,8 +308,13 @@ def _run_loop(ap, bp, cp, ai, bi, ci, di, ad, bd, cd, dd, kp, ki, kd, r, u_min, 
             tmp_p[j] = acc
         for j in range(npl):
             xp[j] = tmp_p[j]
-    if not math.isfinite(sq):
-        return math.inf
+        # tail states: z_j,n+1 = a_j z_j,n + u_{n+1-L}
+        k = n + 1 - nnear
+        if nt > 0 and k >= 0:
+            for j in range(nt):
+                z[j] = decay[j] * z[j] + u_out[k]
+        if not math.isfinite(y):
+            return math.inf
     return sq
 
 
@@ -250,26 +337,38 @@ class Loop:
         self.plant = discretise_plant(plant, ts)
         self._cache: dict = {}
 
-    def _filters(self, lam: float, mu: float):
-        key = (round(lam, 12), round(mu, 12))
+    def simulate(self, controller, reference: np.ndarray) -> LoopResult:
+        """The loop from rest on ``reference`` (m, relative to the start position).
+
+        ``controller``: controller parameters (pservo.controllers.ControllerParams),
+        a controller with ``.params`` (the real-time one), or :class:`Gains`
+        (a PID or FOPID with the default implementation)."""
+        params = getattr(controller, "params", controller)
+        if isinstance(params, Gains):
+            params = params.params(self.ts, self.u_min, self.u_max)
+        if abs(params.ts - self.ts) > 1e-12 * self.ts:
+            raise BadInput(f"the controller's sample time {params.ts:g} s is not the loop's {self.ts:g} s")
+        r = np.ascontiguousarray(reference, dtype=float)
+        kp, fi, fd = self._filters(params)
+        p = self.plant
+        if p.horizon and len(r) > p.horizon:
+            self.plant = p = discretise_plant(self.plant_tf, self.ts, 2 * len(r))
+        y = np.empty_like(r)
+        u = np.empty_like(r)
+        lo, hi = max(self.u_min, params.u_min), min(self.u_max, params.u_max)
+        sq = _run_loop(p.ss.a, p.ss.b, p.ss.c, p.near, p.decay, p.weight, fi.a, fi.b, fi.c, fi.d, fd.a, fd.b, fd.c, fd.d,
+                       kp, params.derivative_on == "measurement", r, lo, hi, y, u, _NO_INPUT)
+        return LoopResult(y=y, u=u, ise=float(sq) * self.ts)
+
+    def _filters(self, params):
+        key = (tuple(params.power_terms()), params.ts, params.implementation)
         f = self._cache.get(key)
         if f is None:
-            f = (integral_filter(lam, self.ts), derivative_filter(mu, self.ts))
+            f = controller_ss(params)
             if len(self._cache) > 256:
                 self._cache.clear()
             self._cache[key] = f
         return f
 
-    def simulate(self, gains: Gains, reference: np.ndarray) -> LoopResult:
-        """The loop from rest on ``reference`` (m, relative to the start position)."""
-        r = np.ascontiguousarray(reference, dtype=float)
-        fi, fd = self._filters(gains.lam, gains.mu)
-        p = self.plant
-        y = np.empty_like(r)
-        u = np.empty_like(r)
-        sq = _run_loop(p.a, p.b, p.c, fi.a, fi.b, fi.c, fi.d, fd.a, fd.b, fd.c, fd.d,
-                       gains.kp, gains.ki, gains.kd, r, self.u_min, self.u_max, y, u)
-        return LoopResult(y=y, u=u, ise=float(sq) * self.ts)
-
-    def ise(self, gains: Gains, reference: np.ndarray) -> float:
-        return self.simulate(gains, reference).ise
+    def ise(self, controller, reference: np.ndarray) -> float:
+        return self.simulate(controller, reference).ise

@@ -11,7 +11,8 @@ with g0 the start, so each reference weighs the same whatever its scale
 
 Search: Nelder-Mead simplex (Nelder and Mead, Computer Journal 7, 1965,
 308-313; scipy ``minimize(method="Nelder-Mead")``) on log-gains (all gains
-positive) and bounded orders 0 < lambda <= 1, 0 <= mu < 2; it needs no
+positive, within 1.5 decades of the start: a model without noise rewards
+unbounded gains) and bounded orders 0 < lambda <= 1, 0 < mu < 2; it needs no
 gradient, and the cost has kinks where the valve saturates. As the paper
 does for the FOPID: start from the PID gains (lambda = mu = 1), tune lambda
 and mu, then all five. PID start: P crossover where the plant's phase is
@@ -37,7 +38,7 @@ from pservo.fractional import FOTF
 
 TRACK_REFS = ("sine", "step", "ramp", "multistep")
 LAM_BOUNDS = (0.005, 1.0)
-MU_BOUNDS = (0.0, 1.99)
+MU_BOUNDS = (0.005, 1.99)
 
 
 def track_references(ts: float | None = None, protocol=None, refs=TRACK_REFS) -> dict[str, np.ndarray]:
@@ -79,18 +80,37 @@ class TuneResult:
     evaluations: int
     seconds: float
     stages: list = field(default_factory=list)  #: (name, cost after the stage)
+    implementation: object = None  #: the controller file's implementation (before/after use it)
+
+    def params(self, ts: float, u_min: float, u_max: float):
+        """The tuned controller's parameters (for pservo.controllers.save_controller_file)."""
+        p = self.gains.params(ts, u_min, u_max, self.implementation)
+        return p.replace(description=f"pservo tune: {self.controller} for minimum ISE")
+
+
+def search_implementation(controller: str):
+    """The implementation the search simulates: the PID's own; for the FOPID an
+    Oustaloup design (closed form, about 1 ms per new order) over a wide band,
+    because the default least-squares design costs about 90 ms per new order."""
+    from pservo.controllers.params import PID_IMPLEMENTATION, Implementation
+
+    if controller == "pid":
+        return PID_IMPLEMENTATION
+    return Implementation(method="oustaloup", w_low=1e-2, w_high=1e3, order=9)
 
 
 class _Cost:
     """cost(g) = sum ISE_ref(g) / ISE_ref(norm); counts evaluations."""
 
-    def __init__(self, loop: Loop, refs: dict, norm: dict):
+    def __init__(self, loop: Loop, refs: dict, norm: dict, implementation):
         self.loop, self.refs, self.norm = loop, refs, norm
+        self.implementation = implementation
         self.evaluations = 0
 
     def ise(self, g: Gains) -> dict:
         self.evaluations += 1
-        return {name: self.loop.ise(g, r) for name, r in self.refs.items()}
+        params = g.params(self.loop.ts, self.loop.u_min, self.loop.u_max, self.implementation)
+        return {name: self.loop.ise(params, r) for name, r in self.refs.items()}
 
     def __call__(self, g: Gains) -> float:
         values = self.ise(g)
@@ -106,7 +126,7 @@ def _minimise(fun, x0, bounds, max_evals: int):
     return res.x, float(res.fun)
 
 
-def _log_bounds(g: Gains, decades: float = 3.0):
+def _log_bounds(g: Gains, decades: float = 1.5):
     return [(math.log(v) - decades * math.log(10), math.log(v) + decades * math.log(10)) for v in (g.kp, g.ki, g.kd)]
 
 
@@ -120,19 +140,26 @@ def tune(
     u_max: float = 5.0,
     start: Gains | None = None,
     max_evals: int = 600,
+    implementation=None,
 ) -> TuneResult:
     """Tune a ``"pid"`` or ``"fopid"`` controller for ``plant`` (valve V -> m).
 
     ``refs``: name -> reference relative to its start (m), sampled every ``ts``.
     ``start``: the PID start (``"pid"``: :func:`pid_start` by default) or the
     PID gains the FOPID starts from (``"fopid"``: a PID tuned first by default).
-    ``max_evals`` bounds each Nelder-Mead stage.
+    ``max_evals`` bounds each Nelder-Mead stage. ``implementation``: that of
+    the controller file (pservo.controllers.params.Implementation; the type's
+    default if None); ISE before and after are computed with it.
     """
     if controller not in ("pid", "fopid"):
         raise BadInput(f"unknown controller type {controller!r}: expected pid or fopid")
     if not refs:
         raise BadInput("no references to tune on")
     t0 = time.perf_counter()
+    if implementation is None:
+        from pservo.controllers.params import PID_IMPLEMENTATION, Implementation
+
+        implementation = PID_IMPLEMENTATION if controller == "pid" else Implementation()
     loop = Loop(plant, ts, u_min, u_max)
     evaluations = 0
     stages = []
@@ -140,16 +167,17 @@ def tune(
         start = pid_start(plant)
         if controller == "fopid":
             pid = tune(plant, "pid", refs, ts, u_min=u_min, u_max=u_max, max_evals=max_evals)
+            stages.extend(pid.stages)
             evaluations += pid.evaluations
-            stages.append(("pid", pid.cost_after))
             start = pid.gains
     start = Gains(start.kp, start.ki, start.kd, 1.0, 1.0) if controller == "pid" else start
     if min(start.kp, start.ki, start.kd) <= 0:
         raise BadInput(f"start gains must be positive: {start}")
-    before = {name: loop.ise(start, r) for name, r in refs.items()}
-    if not all(math.isfinite(v) and v > 0 for v in before.values()):
+    search = _Cost(loop, refs, {k: 1.0 for k in refs}, search_implementation(controller))
+    norm = search.ise(start)
+    if not all(math.isfinite(v) and v > 0 for v in norm.values()):
         raise RunFailed(f"the loop diverges at the start gains {start.expression()} on {plant}")
-    cost = _Cost(loop, refs, before)
+    cost = _Cost(loop, refs, norm, search.implementation)
 
     def gains_of(x, lam, mu):
         return Gains(math.exp(x[0]), math.exp(x[1]), math.exp(x[2]), lam, mu)
@@ -171,33 +199,49 @@ def tune(
         x, lam, mu = z[:3], float(z[3]), float(z[4])
         stages.append(("all five", c))
     gains = gains_of(x, lam, mu)
-    after = {name: loop.ise(gains, r) for name, r in refs.items()}
-    cost_after = sum(after[k] / before[k] for k in after)
-    cost_before = float(len(before))
+    # Before and after with the implementation the controller file will carry.
+    final = _Cost(loop, refs, norm, implementation)
+    before = final.ise(start)
+    after = final.ise(gains)
+    cost_before = sum(before[k] / norm[k] for k in before)
+    cost_after = sum(after[k] / norm[k] for k in after)
     if not math.isfinite(cost_after) or cost_after > cost_before * (1 + 1e-9):
         raise RunFailed(f"the {controller} tuning diverged (cost {cost_after:g} against {cost_before:g} at the start)")
-    check_loop_stable(plant, gains)
+    if not check_loop_stable(plant, gains):
+        stages.append(("stability test undecided", cost_after))
     return TuneResult(controller, start, gains, before, after, cost_before, cost_after,
-                      evaluations + cost.evaluations, time.perf_counter() - t0, stages)
+                      evaluations + search.evaluations + cost.evaluations + final.evaluations,
+                      time.perf_counter() - t0, stages, implementation)
 
 
-def check_loop_stable(plant: FOTF, gains: Gains) -> None:
-    """RunFailed if the unity-feedback loop of ``plant`` with the ideal controller is unstable."""
+def check_loop_stable(plant: FOTF, gains: Gains) -> bool:
+    """RunFailed if the unity-feedback loop of ``plant`` with the ideal controller
+    is unstable (pservo.fractional.stability.is_stable). Returns False when that
+    test cannot decide (it raises for some characteristic functions); the
+    simulated references then are the only evidence."""
     from pservo.fractional.stability import is_stable
 
     c = FOTF(((gains.kp, 0.0), (gains.ki, -gains.lam), (gains.kd, gains.mu)))
     loop = (c * plant).feedback(1.0)
-    if not is_stable(loop):
+    try:
+        stable = is_stable(loop)
+    except (RunFailed, ArithmeticError, ValueError):
+        return False
+    if not stable:
         raise RunFailed(f"the tuned loop is unstable: {gains.expression()} on {plant}")
+    return True
 
 
-def ise_map(loop: Loop, refs: dict[str, np.ndarray], gains: Gains, lam: np.ndarray, mu: np.ndarray) -> np.ndarray:
+def ise_map(loop: Loop, refs: dict[str, np.ndarray], gains: Gains, lam: np.ndarray, mu: np.ndarray,
+            implementation=None) -> np.ndarray:
     """Total ISE (m^2 s, summed over ``refs``) at each (lambda, mu) of the grid, gains fixed:
-    the paper's Fig. 6. Shape (len(mu), len(lam)); inf where the loop diverges."""
+    the paper's Fig. 6. Shape (len(mu), len(lam)); inf where the loop diverges.
+    The FOPID is simulated with ``implementation`` (the search's by default)."""
+    impl = implementation if implementation is not None else search_implementation("fopid")
     out = np.empty((len(mu), len(lam)))
     for i, m in enumerate(mu):
         for j, l in enumerate(lam):
-            g = Gains(gains.kp, gains.ki, gains.kd, float(l), float(m))
+            g = Gains(gains.kp, gains.ki, gains.kd, float(l), float(m)).params(loop.ts, loop.u_min, loop.u_max, impl)
             total = sum(loop.ise(g, r) for r in refs.values())
             out[i, j] = total if math.isfinite(total) and total < 1e6 else math.inf
     return out

@@ -1,0 +1,211 @@
+"""Reports of runs in the layout of the paper's Table 1 (pure: records in, tables out).
+
+One row per run (:func:`run_row`) with the design card's json keys; grouped
+into tables (:func:`tables`):
+
+- ``track`` runs on ``model:`` devices (the simulation study): references as
+  rows, plant x controller as columns, like Table 1's simulation half;
+- ``track`` runs on the rig (``sim`` or ``can``): references as rows,
+  controllers as columns, and which controller had the lowest ISE;
+- every other run (warm-up, identification): one line each.
+
+A cell holds the mean ISE of the *complete* runs that fall in it (and their
+count when more than one); interrupted, aborted or failed runs are shown by
+their status and never averaged in.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from pservo.errors import BadInput
+
+#: The paper's order of the references.
+REF_ORDER = ("sine", "step", "ramp", "multistep")
+ROW_KEYS = ("file", "kind", "status", "ref", "plant", "controller", "ise", "iae", "max_abs_error", "duration")
+
+
+def _finite_or_none(value):
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        return None
+    return x if math.isfinite(x) else None
+
+
+def plant_label(record) -> str:
+    """``sim``, ``can``, or the model of a ``model:`` device (its spec, e.g. a file stem)."""
+    device = record.attrs.get("device")
+    if not isinstance(device, dict):
+        return str(device) if device else "?"
+    kind = device.get("kind", "?")
+    if kind != "model":
+        return str(kind)
+    spec = str(device.get("model") or device.get("expression") or "model")
+    if spec.endswith(".toml"):
+        spec = Path(spec).stem
+    return f"model:{spec}"
+
+
+def controller_label(record) -> str:
+    """The controller's name as given on the command line (``pid``, ``fopid``, a file stem, an expression)."""
+    c = record.attrs.get("controller")
+    protocol = record.attrs.get("protocol")
+    spec = protocol.get("controller") if isinstance(protocol, dict) else None
+    if isinstance(spec, str) and spec:
+        return Path(spec).stem if spec.endswith(".toml") else spec
+    if isinstance(c, dict):
+        for key in ("name", "spec", "type"):
+            if c.get(key):
+                return str(c[key])
+    return str(c) if c else "?"
+
+
+def reference_label(record) -> str | None:
+    if record.kind != "track":
+        return None
+    ref = record.attrs.get("ref")
+    if not ref and isinstance(record.attrs.get("protocol"), dict):
+        ref = record.attrs["protocol"].get("ref")
+    return str(ref) if ref else None
+
+
+def _duration(record) -> float | None:
+    w = record.attrs.get("test_window_s")
+    if isinstance(w, (list, tuple)) and len(w) == 2:
+        return _finite_or_none(float(w[1]) - float(w[0]))
+    t = record.signals.get("t")
+    if t is not None and len(t) > 1:
+        return _finite_or_none(t[-1] - t[0])
+    return None
+
+
+def run_row(record) -> dict:
+    """One run as the json object of ``pservo report --format json``.
+
+    Metrics are those of the run file's ``metrics`` group, for complete track
+    runs only (null otherwise: a partial window is not comparable)."""
+    status = record.status_text
+    complete = status == "complete"
+    track = record.kind == "track"
+    m = record.metrics if (complete and track) else {}
+    return {
+        "file": str(record.path),
+        "kind": record.kind or None,
+        "status": status,
+        "ref": reference_label(record),
+        "plant": plant_label(record),
+        "controller": controller_label(record) if record.kind in ("track",) else None,
+        "ise": _finite_or_none(m.get("ise")),
+        "iae": _finite_or_none(m.get("iae")),
+        "max_abs_error": _finite_or_none(m.get("max_abs_error")),
+        "duration": _duration(record),
+        "reason": record.reason or None,
+    }
+
+
+@dataclass
+class Table:
+    title: str
+    columns: list  #: column headers (the first is the reference)
+    rows: list  #: lists of cell texts
+    values: dict = field(default_factory=dict)  #: (row name, column name) -> mean ISE (complete runs)
+
+
+def _cell(rows_in_cell: list[dict]) -> tuple[str, float | None]:
+    done = [r["ise"] for r in rows_in_cell if r["status"] == "complete" and r["ise"] is not None]
+    other = sorted({r["status"] for r in rows_in_cell if r["status"] != "complete"})
+    text = ""
+    mean = None
+    if done:
+        mean = sum(done) / len(done)
+        text = f"{mean:.3g}" + (f" (n={len(done)})" if len(done) > 1 else "")
+    if other:
+        text = (text + " " if text else "") + "[" + ", ".join(other) + "]"
+    return text or "-", mean
+
+
+def _ref_key(ref):
+    return (REF_ORDER.index(ref) if ref in REF_ORDER else len(REF_ORDER), str(ref))
+
+
+def _track_table(title: str, rows: list[dict], column_of, winner: bool) -> Table:
+    columns = sorted({column_of(r) for r in rows})
+    refs = sorted({r["ref"] for r in rows}, key=_ref_key)
+    header = ["reference"] + columns + ["time (s)"] + (["lowest ISE"] if winner and len(columns) > 1 else [])
+    out_rows, values = [], {}
+    for ref in refs:
+        line = [str(ref)]
+        best, best_col = None, None
+        durations = []
+        for col in columns:
+            cell_rows = [r for r in rows if r["ref"] == ref and column_of(r) == col]
+            text, mean = _cell(cell_rows)
+            line.append(text)
+            durations += [r["duration"] for r in cell_rows if r["duration"] is not None]
+            if mean is not None:
+                values[(ref, col)] = mean
+                if best is None or mean < best:
+                    best, best_col = mean, col
+        line.append(f"{max(durations):.3g}" if durations else "-")
+        if winner and len(columns) > 1:
+            complete = [c for c in columns if (ref, c) in values]
+            line.append(best_col if len(complete) > 1 else "-")
+        out_rows.append(line)
+    return Table(title, header, out_rows, values)
+
+
+def tables(rows: list[dict]) -> list[Table]:
+    """The report's tables (see the module doc)."""
+    out = []
+    track = [r for r in rows if r["kind"] == "track" and r["ref"]]
+    sim = [r for r in track if str(r["plant"]).startswith("model:")]
+    rig = [r for r in track if not str(r["plant"]).startswith("model:")]
+    if sim:
+        out.append(_track_table("Simulation (model devices): ISE (m^2 s), plant x controller", sim,
+                                lambda r: f"{r['plant'][6:]} + {r['controller']}", winner=False))
+    for plant in sorted({r["plant"] for r in rig}):
+        out.append(_track_table(f"Rig ({plant}): ISE (m^2 s) by controller", [r for r in rig if r["plant"] == plant],
+                                lambda r: r["controller"], winner=True))
+    others = [r for r in rows if r not in track]
+    if others:
+        header = ["file", "kind", "status", "plant", "time (s)", "reason"]
+        lines = [[Path(r["file"]).name, str(r["kind"]), r["status"], str(r["plant"]),
+                  f"{r['duration']:.3g}" if r["duration"] is not None else "-", r["reason"] or ""] for r in others]
+        out.append(Table("Other runs", header, lines))
+    return out
+
+
+def rows_of(paths) -> list[dict]:
+    """Read run files (pservo.store.runfile.open_run) into rows; BadInput if none."""
+    from pservo.store.runfile import open_run
+
+    paths = list(paths)
+    if not paths:
+        raise BadInput("no run files to report on")
+    return [run_row(open_run(Path(p))) for p in paths]
+
+
+def to_json(rows: list[dict]) -> str:
+    return json.dumps([{k: r.get(k) for k in ROW_KEYS} for r in rows], indent=2)
+
+
+def to_csv(rows: list[dict]) -> str:
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(ROW_KEYS)
+    for r in rows:
+        writer.writerow(["" if r.get(k) is None else r.get(k) for k in ROW_KEYS])
+    return buf.getvalue()
+
+
+def to_markdown(table: Table) -> str:
+    lines = [f"**{table.title}**", "", "| " + " | ".join(table.columns) + " |",
+             "| " + " | ".join("---" for _ in table.columns) + " |"]
+    lines += ["| " + " | ".join(row) + " |" for row in table.rows]
+    return "\n".join(lines)
