@@ -5,6 +5,7 @@ both layouts checked against hand-packed references (struct), not the code."""
 from __future__ import annotations
 
 import copy
+import os
 import struct
 from dataclasses import replace
 
@@ -245,3 +246,27 @@ def test_same_number_in_the_other_id_format_is_not_ours():
     extended = can.Message(arbitration_id=standard.arbitration_id, data=standard.data, is_extended_id=True)
     assert layout.classify(standard).kind == "command"
     assert layout.classify(extended) is None
+
+
+def test_udp_multicast_buses_on_one_port_hear_only_their_own_group():
+    """Linux delivers every group joined on a port to each socket bound to it unless
+    IP_MULTICAST_ALL is off; open_bus turns it off, so channels separate rigs."""
+    from pservo.devices.can import open_bus
+
+    port = 40000 + os.getpid() % 10000
+    configs = [parse_can_section(with_can(can_rig("dbc"), interface="udp_multicast", channel=f"239.77.{os.getpid() % 250}.{k}",
+                                          bus_options={"port": port}).raw, None) for k in (1, 2)]
+    a, b = (open_bus(c) for c in configs)
+    try:
+        b.send(can.Message(arbitration_id=0x123, data=[1], is_extended_id=False))
+        assert a.recv(0.3) is None  # another group on the same port
+        other = open_bus(configs[0])
+        try:
+            other.send(can.Message(arbitration_id=0x124, data=[2], is_extended_id=False))
+            got = a.recv(1.0)
+            assert got is not None and got.arbitration_id == 0x124  # its own group still works
+        finally:
+            other.shutdown()
+    finally:
+        a.shutdown()
+        b.shutdown()

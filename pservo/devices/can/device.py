@@ -42,11 +42,40 @@ _START_RETRY_S = 0.05  # start request repeated this often while the node has no
 _DRAIN_MAX = 10_000  # frames taken off the bus per read at most (a flood cannot hang the loop)
 
 
+# Linux socket options (linux/in.h, linux/in6.h): with them at 0 a socket bound to
+# INADDR_ANY:port hears only the multicast groups it joined itself, not every group
+# any socket of the host joined on that port (the default, 1).
+_IP_MULTICAST_ALL = 49
+_IPV6_MULTICAST_ALL = 29
+
+
+def _only_own_group(bus: can.BusABC) -> None:
+    """udp_multicast on Linux: make the channel (the group) what separates two buses
+    on one port, as one would expect, rather than the port alone. Best effort: the
+    socket is python-can's private attribute, and other systems lack the option."""
+    import socket
+
+    sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
+    if sock is None:
+        return
+    try:
+        if sock.family == socket.AF_INET6:
+            sock.setsockopt(socket.IPPROTO_IPV6, _IPV6_MULTICAST_ALL, 0)
+        else:
+            sock.setsockopt(socket.IPPROTO_IP, _IP_MULTICAST_ALL, 0)
+    except OSError:
+        pass
+
+
 def open_bus(config: CanConfig) -> can.BusABC:
-    """``can.Bus`` for the rig; BadInput for an unknown interface, DeviceError if it cannot be opened."""
+    """``can.Bus`` for the rig; BadInput for an unknown interface, DeviceError if it cannot be opened.
+    A ``udp_multicast`` bus hears only its own group (see :func:`_only_own_group`)."""
     kwargs = config.bus_kwargs()
     try:
-        return can.Bus(**kwargs)
+        bus = can.Bus(**kwargs)
+        if config.interface == "udp_multicast":
+            _only_own_group(bus)
+        return bus
     except NotImplementedError as exc:  # can.CanInterfaceNotImplementedError is one
         if "unknown interface" in str(exc).lower():
             raise BadInput(f"{config.where} [can]: python-can has no interface {config.interface!r}") from None
