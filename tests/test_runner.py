@@ -273,3 +273,20 @@ def test_record_test_window_matches_the_metrics(tmp_path):
     s = rec.signals
     again = error_metrics(s["t"][i0:i1], s["reference"][i0:i1], s["position"][i0:i1])
     assert again["ise"] == pytest.approx(rec.metrics["ise"], rel=1e-12)
+
+
+def test_non_finite_controller_output_fails_the_run(tmp_path):
+    class Broken(PController):
+        def update(self, reference, measurement):
+            return math.nan if measurement > 0.26 else super().update(reference, measurement)
+
+    dev = Integrator(x0=0.25)
+    result = _track(tmp_path, dev, Broken(4.0), amplitude=0.05, offset=0.25)
+    assert result.status == "failed" and "not finite" in result.reason and dev.u == 5.0
+
+
+def test_a_run_too_long_to_keep_in_memory_is_refused(tmp_path):
+    dev = Integrator()
+    with pytest.raises(BadInput, match="samples, more than"):
+        _track(tmp_path, dev, PController(4.0, ts=1e-5), ref="sine", amplitude=0.05, offset=0.25, duration=60.0, ts=1e-5)
+    assert dev.commands == [] and list(tmp_path.iterdir()) == []

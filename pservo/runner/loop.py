@@ -129,6 +129,8 @@ def run_loop(
             r = reference[k]
             monitor.check(s, r, last_valve)
             u = controller.update(r, s.position)
+            if not math.isfinite(u):
+                raise SafetyStop(f"the controller's output is not finite ({u!r})")
             v = device.command(centre + u)
             last_valve = v
             col = data[:, k]

@@ -39,6 +39,10 @@ from pservo.store.rigfile import Rig, resolve_rig
 from pservo.store.runfile import RunFile, ensure_runs_dir
 
 
+#: samples one run may record (7 float64 signals each: 280 MB), e.g. 83 min at 1 kHz
+MAX_SAMPLES = 5_000_000
+
+
 @dataclass
 class RunResult:
     path: Path  #: the run file
@@ -129,6 +133,9 @@ def execute_plan(
             check_start(start, rig.limits)
             full = plan.with_approach(start)
             check_plan(full.reference, rig.limits, "the approach to the start")
+            if full.n > MAX_SAMPLES:
+                raise BadInput(f"the run would record {full.n} samples, more than {MAX_SAMPLES} "
+                               f"(the loop keeps them in memory): shorten it or use a longer --ts")
             if stop.requested:  # interrupted while the device opened: nothing recorded, nothing moved
                 raise KeyboardInterrupt(stop.reason)
             runfile = RunFile.create(
