@@ -150,7 +150,7 @@ class CanDevice(Device):
     def _abandon(self) -> None:
         """Opening failed: still send the centre command, then release the bus."""
         try:
-            self._bus.send(self.layout.command_frame(self.valve.centre_v), timeout=0.1)
+            self._bus.send(self.layout.command_frame(self.valve.centre_v), timeout=self.config.command_timeout_s)
         except Exception:  # the bus may be the reason we are here
             pass
         self._closed = True
@@ -173,7 +173,9 @@ class CanDevice(Device):
     # bus I/O --------------------------------------------------------------------
     def _send(self, msg: can.Message) -> None:
         try:
-            self._bus.send(msg, timeout=0.05)
+            # A send blocked longer than the node's command timeout is a failed bus:
+            # by then the node has centred the valve by itself.
+            self._bus.send(msg, timeout=self.config.command_timeout_s)
         except (can.CanError, OSError) as exc:
             self._failure = self._failure or f"CAN send failed: {exc}"
             raise DeviceError(f"CAN bus {self.config.channel!r}: send failed: {exc}") from None
