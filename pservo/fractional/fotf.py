@@ -167,9 +167,22 @@ class FOTF:
         return np.asarray(self(1j * w))
 
     def bode(self, w) -> tuple[np.ndarray, np.ndarray]:
-        """Magnitude (dB) and unwrapped phase (deg) at w (rad/s)."""
+        """Magnitude (dB) and unwrapped phase (deg) at w (rad/s, increasing).
+
+        The phase is unwrapped along w and shifted by a multiple of 360 deg to
+        lie within 180 deg of the low-frequency asymptote
+        (beta_low - alpha_low) * 90 deg (+180 for a negative gain), so that
+        1/s^3 reads -270 deg, not +90."""
+        w = np.asarray(w, dtype=float)
         h = self.freqresp(w)
-        return 20 * np.log10(np.abs(h)), np.degrees(np.unwrap(np.angle(h)))
+        mag = 20 * np.log10(np.abs(h))
+        phase = np.degrees(np.unwrap(np.angle(h)))
+        if self.num and phase.size:
+            (cn, en), (cd, ed) = self.num[-1], self.den[-1]
+            asymptote = (en - ed) * 90.0 + (180.0 if cn / cd < 0 else 0.0)
+            first = phase.flat[0]
+            phase = phase + 360.0 * np.round((asymptote - first) / 360.0)
+        return mag, phase
 
     # algebra --------------------------------------------------------------
     @staticmethod
