@@ -21,8 +21,11 @@ DRIVER = r"""
 int main(void)
 {
     NAME_state s;
-    double r, m;
+    double r, m, m0, out0;
+    int bumpless;
     NAME_init(&s);
+    if (scanf("%d %lf %lf", &bumpless, &m0, &out0) != 3) return 1;
+    if (bumpless) NAME_reset_bumpless(&s, (NAME_real)m0, (NAME_real)out0);
     while (scanf("%lf %lf", &r, &m) == 2) {
         NAME_real u = NAME_step(&s, (NAME_real)r, (NAME_real)m);
         printf("%.17g\n", (double)u);
@@ -46,22 +49,27 @@ def signals(n=10_000, seed=3):
     return ref, meas
 
 
-def compile_and_run(tmp_path, ctrl, precision, ref, meas, name="ctrl"):
+def compile_and_run(tmp_path, ctrl, precision, ref, meas, name="ctrl", bumpless=None):
     export_c(ctrl, tmp_path, name=name, precision=precision)
     (tmp_path / "main.c").write_text(DRIVER.replace("NAME", name))
     exe = tmp_path / "run"
-    subprocess.run(
+    built = subprocess.run(
         [CC, "-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-pedantic", "-ffp-contract=off",
          str(tmp_path / "main.c"), str(tmp_path / f"{name}.c"), "-o", str(exe)],
-        check=True, capture_output=True, text=True,
+        capture_output=True, text=True,
     )
-    data = "\n".join(f"{float(r)!r} {float(m)!r}" for r, m in zip(ref, meas))
+    assert built.returncode == 0, built.stderr
+    head = f"1 {bumpless[0]!r} {bumpless[1]!r}\n" if bumpless else "0 0 0\n"
+    data = head + "\n".join(f"{float(r)!r} {float(m)!r}" for r, m in zip(ref, meas))
     out = subprocess.run([str(exe)], input=data, check=True, capture_output=True, text=True).stdout
     return np.array([float(x) for x in out.split()])
 
 
-def python_run(ctrl, ref, meas):
-    ctrl.reset()
+def python_run(ctrl, ref, meas, bumpless=None):
+    if bumpless:
+        ctrl.reset(measurement=bumpless[0], output=bumpless[1])
+    else:
+        ctrl.reset()
     return np.array([ctrl.update(float(r), float(m)) for r, m in zip(ref, meas)])
 
 
@@ -103,9 +111,23 @@ def test_c_matches_python(tmp_path, case, precision, tol):
     assert rel <= tol
 
 
+@needs_cc
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_c_bumpless_start_matches_python(tmp_path, case):
+    ctrl = CASES[case]()
+    ref, meas = signals(2000)
+    start = (float(meas[0]), 1.3)
+    u_py = python_run(ctrl, ref, meas, start)
+    u_c = compile_and_run(tmp_path, ctrl, "double", ref, meas, bumpless=start)
+    if ctrl._int_terms:
+        assert u_py[0] == pytest.approx(1.3, abs=1e-12)  # the first command is the given one
+    assert np.max(np.abs(u_c - u_py)) / np.max(np.abs(u_py)) <= 1e-9
+
+
 def test_c_header_names_the_interface():
     header, source = generate_c(load_controller("fopid"), "servo1", "float")
-    for symbol in ("typedef float servo1_real;", "servo1_state", "servo1_init", "servo1_reset", "servo1_step"):
+    for symbol in ("typedef float servo1_real;", "servo1_state", "servo1_init", "servo1_reset", "servo1_step",
+                   "servo1_reset_bumpless"):
         assert symbol in header
     assert "#include <" not in source  # dependency-free
 

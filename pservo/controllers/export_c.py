@@ -13,10 +13,12 @@ Interface (``NAME`` is the prefix, default ``pservo_ctrl``)::
     typedef double NAME_real;                  /* or float */
     void NAME_init(NAME_state *s);             /* zero states */
     void NAME_reset(NAME_state *s);            /* zero states */
+    void NAME_reset_bumpless(NAME_state *s, NAME_real measurement, NAME_real output);
     NAME_real NAME_step(NAME_state *s, NAME_real reference, NAME_real measurement);
 
-The bumpless start of the Python ``reset(measurement, output)`` is not
-exported: the C controller starts from zero states.
+``NAME_reset_bumpless`` is the Python ``reset(measurement, output)``: the
+first step's command equals ``output`` (clamped), the states preloaded as in
+:meth:`SumOfPowersController._bumpless`.
 """
 
 from __future__ import annotations
@@ -88,10 +90,14 @@ typedef {precision} {real};
 typedef struct {{
 {chr(10).join(state_fields) if state_fields else "    int unused;"}
     {real} i_out; /* held integral output (anti-windup) */
+    int pending; /* bumpless start waiting for the first step */
+    {real} pending_output;
 }} {name}_state;
 
 void {name}_init({name}_state *s);
 void {name}_reset({name}_state *s);
+/* The first step's command equals output (clamped to the limits): no bump. */
+void {name}_reset_bumpless({name}_state *s, {real} measurement, {real} output);
 {real} {name}_step({name}_state *s, {real} reference, {real} measurement);
 
 #endif
@@ -160,8 +166,12 @@ static void op{idx}_commit({name}_state *s, {real} x)
     s->xp{idx} = s->xpn{idx};
 }}"""
             )
+    for idx, op in enumerate(ops):
+        steps.append(_preload_c(name, real, idx, op, lit, is_first_integral=(idx == 0 and n_int > 0)))
+    steps.append(_bumpless_c(name, real, controller, ops, n_int, lit))
     d_in = "-measurement" if controller.params.derivative_on == "measurement" else "e"
     body = [f"    {real} e = reference - measurement;", f"    {real} d_in = {d_in};", f"    {real} d = 0;", f"    {real} u, u_pd;"]
+    body.append("    if (s->pending) bumpless(s, e, measurement);")
     body.append("    (void)d_in;")
     for idx in range(n_int, len(ops)):
         body.append(f"    {{ {real} y = op{idx}_step(s, d_in); op{idx}_commit(s, d_in); d = d + y; }}")
@@ -197,6 +207,16 @@ void {name}_reset({name}_state *s)
     (void)i;
 {chr(10).join(reset)}
     s->i_out = 0;
+    s->pending = 0;
+    s->pending_output = 0;
+}}
+
+void {name}_reset_bumpless({name}_state *s, {real} measurement, {real} output)
+{{
+    (void)measurement;
+    {name}_reset(s);
+    s->pending = 1;
+    s->pending_output = output;
 }}
 
 void {name}_init({name}_state *s)
@@ -210,6 +230,110 @@ void {name}_init({name}_state *s)
 }}
 """
     return header, source
+
+
+def _preload_c(name: str, real: str, idx: int, op, lit, is_first_integral: bool) -> str:
+    """C of OperatorState.preload (and preload_for_output for the first integral)."""
+    d = op.design
+    out = []
+    if d.kind == "gl":
+        length = len(d.gl_weights) - 1
+        out.append(
+            f"""static {real} op{idx}_preload({name}_state *s, {real} x0)
+{{
+    int i;
+    for (i = 0; i < {length}; ++i) s->h{idx}[i] = x0;
+    s->head{idx} = 0; s->count{idx} = {length};
+    return {lit(op.dc_gain())} * x0;
+}}"""
+        )
+        if is_first_integral:
+            out.append(
+                f"""static {real} op{idx}_preload_for_output({name}_state *s, {real} x_in, {real} y_target)
+{{
+    {real} y0, y1;
+    op{idx}_preload(s, 0); y0 = op{idx}_step(s, x_in);
+    op{idx}_preload(s, 1); y1 = op{idx}_step(s, x_in);
+    op{idx}_preload(s, (y1 != y0) ? (y_target - y0) / (y1 - y0) : 0);
+    return y_target;
+}}"""
+            )
+        return "\n".join(out)
+    n = len(d.r)
+    integ = ""
+    if d.integrator:
+        integ = (
+            f"    s->xp{idx} = x;\n"
+            f"    s->acc{idx} = y_target / {lit(op.k)} - {lit(d.ts)} * x; /* the next step adds ts/2 (x + x) */\n"
+            f"    return y_target;\n"
+        )
+    else:
+        integ = f"    (void)y_target;\n    return {lit(op.k)} * x;\n"
+    uses_chain = is_first_integral and not d.integrator and n > 0
+    if not uses_chain:  # (the first integral's chain start needs no plain preload)
+        out.append(
+            f"""static {real} op{idx}_preload({name}_state *s, {real} x, {real} y_target)
+{{
+    int i;
+    for (i = 0; i < {n}; ++i) {{ s->v{idx}[i] = x; x = x * (1 + R{idx}[i]); }}
+{integ}}}"""
+        )
+    if is_first_integral:
+        if d.integrator or n == 0:
+            body = f"    return op{idx}_preload(s, x_in, y_target);"
+        else:
+            j = min(range(n), key=lambda i: op.c[i])
+            body = f"""    {real} y0, y1;
+    chain{idx}(s, x_in, x_in); y0 = op{idx}_step(s, x_in);
+    chain{idx}(s, x_in, x_in + 1); y1 = op{idx}_step(s, x_in);
+    chain{idx}(s, x_in, x_in + ((y1 != y0) ? (y_target - y0) / (y1 - y0) : 0));
+    return y_target;"""
+            out.append(
+                f"""static void chain{idx}({name}_state *s, {real} x, {real} vj)
+{{
+    int i;
+    for (i = 0; i < {n}; ++i) {{ s->v{idx}[i] = (i == {j}) ? vj : x; x = x + R{idx}[i] * s->v{idx}[i]; }}
+}}"""
+            )
+        out.append(
+            f"""static {real} op{idx}_preload_for_output({name}_state *s, {real} x_in, {real} y_target)
+{{
+{body}
+}}"""
+        )
+    return "\n".join(out)
+
+
+def _bumpless_c(name: str, real: str, controller, ops, n_int: int, lit) -> str:
+    """C of SumOfPowersController._bumpless, in the same order."""
+    d_in = "-measurement" if controller.params.derivative_on == "measurement" else "e"
+
+    def call(idx, x):
+        return f"op{idx}_preload(s, {x})" if ops[idx].design.kind == "gl" else f"op{idx}_preload(s, {x}, 0)"
+
+    lines = [f"    {real} d_in = {d_in}, d_sum = 0, wanted, out = s->pending_output, i_sum = 0;", "    (void)d_in;"]
+    lines.append("    s->pending = 0;")
+    for idx in range(n_int, len(ops)):
+        lines.append(f"    d_sum = d_sum + {call(idx, 'd_in')};")
+    lines.append(f"    if (out > {lit(controller.u_max)}) out = {lit(controller.u_max)};")
+    lines.append(f"    if (out < {lit(controller.u_min)}) out = {lit(controller.u_min)};")
+    lines.append(f"    wanted = out - {lit(controller.kp)} * e - d_sum;")
+    ys = []
+    for idx in range(1, n_int):
+        lines.append(f"    {{ {real} y = {call(idx, 'e')}; wanted = wanted - y; y{idx}_b = y; }}")
+        ys.append(idx)
+    decl = "".join(f" y{idx}_b = 0," for idx in ys)
+    if ys:
+        lines.insert(1, f"    {real}{decl[:-1]};")
+    if n_int:
+        lines.append("    { " + f"{real} y0 = op0_preload_for_output(s, e, wanted);")
+        lines.append("      i_sum = i_sum + y0;" + "".join(f" i_sum = i_sum + y{idx}_b;" for idx in ys) + " }")
+    lines.append("    s->i_out = i_sum;")
+    return f"""static void bumpless({name}_state *s, {real} e, {real} measurement)
+{{
+{chr(10).join(lines)}
+    (void)wanted; (void)measurement;
+}}"""
 
 
 def export_c(controller: SumOfPowersController, directory, name: str = "pservo_ctrl", precision: str = "double") -> list[Path]:

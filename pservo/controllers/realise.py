@@ -284,7 +284,7 @@ class OperatorState:
         if self.design.integrator:
             return math.inf
         if self.design.kind == "gl":
-            return self.k * math.fsum(self.w)
+            return self.k * self.wsum[-1]
         g = self.k
         for r in self.r:
             g *= 1.0 + r
