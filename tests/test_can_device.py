@@ -155,3 +155,9 @@ def test_malformed_frames_with_our_ids_are_counted_and_skipped():
         finally:
             other.shutdown()
         assert device.read().position == pytest.approx(0.3, abs=POSITION_LSB["dbc"])
+
+
+def test_lockstep_step_is_exposed_for_the_loop_to_match():
+    for mode, expected in (("lockstep", 0.001), ("free", None)):
+        with served(can_rig("dbc", mode), plant=RampPlant()) as (_, device):
+            assert device.lockstep_step_s == expected

@@ -10,6 +10,7 @@ Read from :attr:`pservo.store.rigfile.Rig.raw` (the common ``[device]``,
     layout = "dbc"                  # or "canopen" (CiA 401)
     mode = "free"                   # or "lockstep" (SYNC-driven, deterministic)
     sample_time_s = 0.001           # node's sensor period / physics step per SYNC
+                                    # (lockstep: must equal the loop's sample time)
     heartbeat_period_s = 0.1        # node heartbeat (NODE_STATUS / 0x700 + node id)
     command_timeout_s = 0.1         # node centres its valve when commands stop this long
     reply_timeout_s = 0.05          # lockstep: longest wait for the tick's sensor frame

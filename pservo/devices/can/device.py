@@ -277,6 +277,13 @@ class CanDevice(Device):
             self._tick += 1
             self._send(self.layout.sync_frame(self._counter(self._tick)))
 
+    @property
+    def lockstep_step_s(self) -> float | None:
+        """In lockstep mode the time (s) the node steps per SYNC, i.e. per command:
+        a loop must run at this sample time for the plant's time to be the loop's.
+        None in free-running mode (the node runs on the wall clock)."""
+        return self._ts if self.config.lockstep else None
+
     # reporting -----------------------------------------------------------------------
     def link_status(self) -> dict:
         """What the link looks like: frame counts, node state, heartbeat age (s)."""
