@@ -45,16 +45,41 @@ def test_oustaloup_is_exact_at_the_geometric_centre():
     assert abs(h) == pytest.approx(1.0, rel=1e-12)
 
 
+def toolbox_refined(a, wb, wh, n, w, b=10.0, d=9.0):
+    """The refined Oustaloup filter as two MATLAB toolboxes publish it (gain
+    (d wh / b)^a), written out here from the formula, for comparison."""
+    k = np.arange(1, n + 1)
+    wz, wp = wb * (wh / wb) ** ((k - 0.5 - 0.5 * a) / n), wb * (wh / wb) ** ((k - 0.5 + 0.5 * a) / n)
+    s = 1j * w
+    h = (d * wh / b) ** a * (d * s**2 + b * wh * s) / (d * (1 - a) * s**2 + b * wh * s + d * a)
+    for z, p in zip(wz, wp):
+        h = h * (s + z) / (s + p)
+    return h
+
+
 @pytest.mark.parametrize("a", [0.5, -0.5, 0.2, 0.8])
 def test_refined_oustaloup_error_is_centred(a):
-    r = refined_oustaloup(a, 1e-2, 1e2, 9)
-    w = np.logspace(-2, 2, 400)
-    m = 20 * np.log10(np.abs(scipy_cont(r, w)) / w**a)
-    assert abs(np.mean(m)) < 1e-9
+    r = refined_oustaloup(a, 1e-2, 1e2, 11)
     assert np.all(r.poles < 0)  # stable, no pole at the origin either
-    # the worst errors sit at both ends, of similar size: not one-sided
-    err = r.errors(w)[0]
-    assert err.max() > 0 > err.min()
+    w = np.logspace(-2, 2, 401)  # w[200] = 1 rad/s, the geometric centre
+    m = 20 * np.log10(np.abs(scipy_cont(r, w)) / w ** a)
+    assert abs(m[200]) < 1e-9
+    # the middle two decades are flat about zero, not offset
+    middle = m[100:301]
+    assert np.max(np.abs(middle)) < 0.1
+    if a > 0:
+        tb = 20 * np.log10(np.abs(toolbox_refined(a, 1e-2, 1e2, 11, w)) / w**a)
+        # the same curve, shifted by a constant: the toolboxes' gain offset (d/b)^a
+        assert np.ptp(tb - m) < 1e-9
+        assert np.mean(tb - m) == pytest.approx(20 * a * math.log10(0.9), abs=2e-3)
+
+
+def test_toolbox_refined_gain_offset_is_reproduced_and_removed():
+    w0 = np.array([1.0])  # geometric centre of [1e-2, 1e2]
+    tb = 20 * np.log10(np.abs(toolbox_refined(0.5, 1e-2, 1e2, 11, w0)[0]))
+    assert tb == pytest.approx(-0.46, abs=0.01)
+    ours = refined_oustaloup(0.5, 1e-2, 1e2, 11)
+    assert abs(ours.errors(w0)[0][0]) < 1e-9
 
 
 def test_fit_meets_the_goal_for_s05_with_11_states():

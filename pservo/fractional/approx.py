@@ -25,8 +25,11 @@ Methods
   D. Xue, C. Zhao, Y.Q. Chen, "A modified approximation method of fractional
   order system", Proc. IEEE ICMA 2006, 1043-1048. The published code of two
   MATLAB toolboxes uses the gain (d w_h / b)^a, which leaves a constant
-  0.46 dB offset for a = 0.5; here the gain is *derived* so that the log
-  magnitude error is centred: its mean over the band (log frequency) is zero.
+  offset of (d/b)^a, -0.46 dB for a = 0.5; here the gain is *derived*: the
+  Oustaloup cascade with gain w_h^a is exact in magnitude at the band centre
+  w_c = sqrt(w_b w_h), so the gain is w_h^a / |correction(j w_c)| (about w_h^a,
+  the correction being 1 + O(w_c / w_h) there): the error is zero at the
+  centre and the same shape as the toolboxes', without their offset.
 * :func:`fit_power` -- a least-squares fit of n real zero/pole pairs to
   (jw)^a over the band, continuous or directly in discrete time (z = e^{jwT}),
   started from Oustaloup over a widened band and refined by Levenberg-Marquardt
@@ -253,19 +256,17 @@ def oustaloup(a: float, w_low: float, w_high: float, n: int = 11) -> RationalApp
     return RationalApprox(-wz, -wp, w_high**a, FOTF.s_power(a), w_low, w_high, f"oustaloup(n={n})")
 
 
-def _centred_gain(zeros, poles, a, w_low, w_high, extra=None) -> float:
-    """The gain that makes the mean log-magnitude error over the band zero
-    (mean over 400 log-spaced points, i.e. in log frequency)."""
-    w = _band_grid(w_low, w_high)
-    s = 1j * w
-    h = np.ones(w.shape, dtype=complex)
+def _centre_exact_gain(zeros, poles, a, w_low, w_high) -> float:
+    """The gain that makes |H(j w_c)| = w_c^a at the band's geometric centre
+    w_c = sqrt(w_low w_high), where Oustaloup's symmetric cascade is exact."""
+    w_c = math.sqrt(w_low * w_high)
+    s = 1j * w_c
+    h = complex(1.0)
     for q in zeros:
-        h = h * (s - q)
+        h *= s - q
     for p in poles:
-        h = h / (s - p)
-    if extra is not None:
-        h = h * extra(s)
-    return float(np.exp(-np.mean(np.log(np.abs(h)) - a * np.log(w))))
+        h /= s - p
+    return float(w_c**a / abs(h))
 
 
 def refined_oustaloup(a: float, w_low: float, w_high: float, n: int = 9, b: float = 10.0, d: float = 9.0) -> RationalApprox:
@@ -275,7 +276,8 @@ def refined_oustaloup(a: float, w_low: float, w_high: float, n: int = 9, b: floa
     with the n Oustaloup corners over [w_low, w_high]. The correction's roots are
     real (its discriminant (b w_h)^2 - 4 d^2 a (1 - a) > 0 for w_h >= 1 and the
     defaults) and are kept as roots. K is derived (not the toolbox value
-    (d w_h / b)^a): the mean log-magnitude error over the band is zero.
+    (d w_h / b)^a, which is off by (d/b)^a): |H(j w_c)| = w_c^a at the
+    band centre w_c = sqrt(w_low w_high).
     """
     _check_order(a)
     _check_band(w_low, w_high)
@@ -287,7 +289,7 @@ def refined_oustaloup(a: float, w_low: float, w_high: float, n: int = 9, b: floa
         pos = refined_oustaloup(-a, w_low, w_high, n, b, d)
         zeros = np.where(pos.zeros == 0.0, -w_low * 1e-3, pos.zeros)
         inv = RationalApprox(zeros, pos.poles, 1.0, FOTF.s_power(-a), w_low, w_high, pos.method)
-        k = _centred_gain(inv.zeros, inv.poles, -a, w_low, w_high)
+        k = _centre_exact_gain(inv.zeros, inv.poles, -a, w_low, w_high)
         return RationalApprox(inv.poles, inv.zeros, 1.0 / k, FOTF.s_power(a), w_low, w_high, pos.method)
     wz, wp = _oustaloup_roots(a, w_low, w_high, n)
     # correction numerator d s^2 + b w_h s = d s (s + b w_h / d)
@@ -300,7 +302,7 @@ def refined_oustaloup(a: float, w_low: float, w_high: float, n: int = 9, b: floa
     cp = np.array([qq / (d * (1.0 - a)), (d * a) / qq])
     zeros = np.r_[-wz, cz]
     poles = np.r_[-wp, cp]
-    k = _centred_gain(zeros, poles, a, w_low, w_high)
+    k = _centre_exact_gain(zeros, poles, a, w_low, w_high)
     return RationalApprox(zeros, poles, k, FOTF.s_power(a), w_low, w_high, f"refined-oustaloup(n={n})")
 
 
