@@ -245,3 +245,51 @@ def ise_map(loop: Loop, refs: dict[str, np.ndarray], gains: Gains, lam: np.ndarr
             total = sum(loop.ise(g, r) for r in refs.values())
             out[i, j] = total if math.isfinite(total) and total < 1e6 else math.inf
     return out
+
+
+def tune_model(
+    model_spec: str,
+    controller: str,
+    out_path=None,
+    map_path=None,
+    *,
+    ts: float | None = None,
+    u_min: float = -5.0,
+    u_max: float = 5.0,
+    protocol=None,
+    map_points: int = 15,
+) -> tuple[TuneResult, "Path", "Path | None"]:
+    """``pservo tune``: tune on a model (file, shipped name or expression), write
+    the controller file (pservo.controllers.save_controller_file) and, with
+    ``map_path``, the ISE map over lambda-mu around the tuned gains (PNG).
+
+    The model must map the valve (V) to the position (m): a set-point model such
+    as G(s) is bad input. Files are written only once the tuning succeeded.
+    Returns (result, controller file, map file or None)."""
+    from pathlib import Path
+
+    from pservo.controllers import save_controller_file
+    from pservo.store.modelfile import resolve_model
+
+    model = resolve_model(model_spec)
+    if model.input.get("name") == "reference":
+        raise BadInput(f"{model_spec} is a closed-loop model (set point -> position); tuning needs valve -> position")
+    step_ts = ts if ts is not None else 1e-3
+    refs = track_references(step_ts, protocol)
+    result = tune(model.tf, controller, refs, step_ts, u_min=u_min, u_max=u_max)
+    out = Path(out_path) if out_path is not None else Path(f"{controller}-tuned.toml")
+    params = result.params(step_ts, u_min, u_max)
+    map_file = None
+    if map_path is not None:
+        from pservo.analysis.figures import ise_map_figure
+
+        loop = Loop(model.tf, step_ts, u_min, u_max)
+        lam = np.linspace(0.05, 1.0, map_points)
+        mu = np.linspace(0.05, 1.95, map_points)
+        values = ise_map(loop, refs, result.gains, lam, mu)
+        map_file = ise_map_figure(lam, mu, values, Path(map_path), best=(result.gains.lam, result.gains.mu))
+    try:
+        save_controller_file(out, params)
+    except OSError as exc:
+        raise BadInput(f"cannot write the controller file {out}: {exc.strerror or exc}") from None
+    return result, out, map_file

@@ -1,3 +1,191 @@
-"""Commands of this group; registered by pservo.cli.main."""
+"""Analysis commands: ``fit``, ``tune``, ``report``, ``export``, ``demo``.
 
-COMMANDS: list = []
+Each parses its options, calls one function of :mod:`pservo.analysis` (or
+:mod:`pservo.runner.demo`) and prints: results on stdout, progress and notes
+on stderr. Registered by pservo.cli.main.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import click
+from rich.table import Table
+
+from pservo.cli.context import AppContext
+
+
+def _g(x, digits=4) -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "-"
+    return f"{x:.{digits}g}"
+
+
+@click.command("fit")
+@click.argument("run", type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.option("--model", "method", type=click.Choice(["tf3", "int", "fo"]), required=True,
+              help="tf3: G(s) from a step run; int, fo: H(s), H_FO(s) from a DFT run.")
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path),
+              help="Model file to write (default: <run>-<model>.toml beside the run).")
+@click.pass_obj
+def fit_cmd(app: AppContext, run, method, output):
+    """Fit a model to an identification run; write a model file, print fit % and J."""
+    from pservo.analysis.fit import fit_run_file
+
+    result, path = fit_run_file(run, method, output)
+    table = Table(title=f"{method} fit of {run.name}: {result.expression}", header_style="bold")
+    table.add_column("parameter")
+    table.add_column("value", justify="right")
+    table.add_column("+- 1 sigma", justify="right")
+    for name, value in result.parameters.items():
+        table.add_row(name, _g(value, 5), _g(result.uncertainties.get(name), 2))
+    table.add_row("J", _g(result.J, 4), "")
+    table.add_row("fit %", f"{result.fit_percent:.2f}", "")
+    points = "samples" if method == "tf3" else "harmonics"
+    table.caption = f"{result.n_points} {points}; model file {path}"
+    app.out.print(table)
+
+
+@click.command("tune")
+@click.argument("model", metavar="MODEL")
+@click.option("--controller", type=click.Choice(["pid", "fopid"]), required=True)
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path),
+              help="Controller file to write (default ./<controller>-tuned.toml).")
+@click.option("--map", "map_file", type=click.Path(dir_okay=False, path_type=Path),
+              help="Also draw the ISE over the lambda-mu plane (PNG), the paper's Fig. 6.")
+@click.option("--ts", type=click.FloatRange(1e-5, 0.1), help="Sample time (s); default 1 ms.")
+@click.option("--u-max", type=click.FloatRange(0.01, 5.0), default=5.0, show_default=True,
+              help="Valve saturation (V either side of centre).")
+@click.option("--protocol", metavar="NAME|FILE", help="Track protocol giving the references (default the shipped one).")
+@click.pass_obj
+def tune_cmd(app: AppContext, model, controller, output, map_file, ts, u_max, protocol):
+    """Tune a PID or PI^lambda D^mu on a model (valve -> position) for minimum ISE."""
+    from pservo.analysis.tune import tune_model
+
+    app.err.print(f"tuning {controller} on {model} (sine, step, ramp, multistep; valve +-{u_max:g} V) ...")
+    result, path, map_path = tune_model(model, controller, output, map_file, ts=ts, u_min=-u_max, u_max=u_max,
+                                        protocol=protocol)
+    table = Table(title=f"{controller} tuned: {result.gains.expression()}", header_style="bold")
+    table.add_column("reference")
+    table.add_column("ISE before (m^2 s)", justify="right")
+    table.add_column("ISE after (m^2 s)", justify="right")
+    for ref in result.ise_after:
+        table.add_row(ref, _g(result.ise_before[ref]), _g(result.ise_after[ref]))
+    table.add_row("cost (sum of ISE / ISE at start)", _g(result.cost_before), _g(result.cost_after))
+    table.caption = (f"start {result.start.expression()}; {result.evaluations} loop simulations in "
+                     f"{result.seconds:.1f} s; controller file {path}" + (f"; map {map_path}" if map_path else ""))
+    app.out.print(table)
+
+
+@click.command("report")
+@click.argument("runs", nargs=-1, required=True, type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.option("--format", "fmt", type=click.Choice(["table", "json", "csv"]), default="table", show_default=True)
+@click.option("--figures", type=click.Path(file_okay=False, path_type=Path),
+              help="Folder for figures: track runs, step fit, Bode of the DFT fits (PNG).")
+@click.pass_obj
+def report_cmd(app: AppContext, runs, fmt, figures):
+    """Tables of runs in the paper's Table 1 layout (ISE per reference and controller)."""
+    from pservo.analysis import report
+
+    rows = report.rows_of(runs)
+    if fmt == "json":
+        click.echo(report.to_json(rows))
+    elif fmt == "csv":
+        click.echo(report.to_csv(rows), nl=False)
+    else:
+        for t in report.tables(rows):
+            table = Table(title=t.title, header_style="bold")
+            for i, col in enumerate(t.columns):
+                table.add_column(col, justify="left" if i == 0 else "right")
+            for row in t.rows:
+                table.add_row(*row)
+            app.out.print(table)
+    if figures is not None:
+        from pservo.analysis.figures import report_figures
+
+        written = report_figures(runs, figures)
+        app.err.print(f"{len(written)} figure(s) in {figures}")
+
+
+@click.command("export")
+@click.argument("run", type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.option("--format", "fmt", type=click.Choice(["csv", "mat"]), required=True)
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path),
+              help="File to write (default: the run's name with .csv or .mat).")
+@click.pass_obj
+def export_cmd(app: AppContext, run, fmt, output):
+    """Export a run's signals and metadata (csv, or .mat for MATLAB)."""
+    from pservo.analysis.export import export_run
+
+    path = export_run(run, fmt, output)
+    app.out.print(str(path))
+
+
+@click.command("demo")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
+              help="Folder for everything the demo makes (default ./demo-out, or --runs when given).")
+@click.option("--fast", is_flag=True, help="A short configuration (fewer moves, shorter tests) for a quick look.")
+@click.pass_context
+def demo_cmd(ctx, out_dir, fast):
+    """The whole paper on the simulated rig, then the simulation study, in one command."""
+    from pservo.runner.demo import run_demo
+
+    app: AppContext = ctx.obj
+    if out_dir is None:
+        runs_given = ctx.find_root().get_parameter_source("runs") == click.core.ParameterSource.COMMANDLINE
+        out_dir = app.runs if runs_given else Path("demo-out")
+    app.err.print(f"pservo demo: everything goes to {out_dir}/")
+    with _DemoView(app) as view:
+        result = run_demo(out_dir, seed=app.seed, fast=fast, on_stage=view.stage, on_run=view.run,
+                          rig_path=app.rig)
+    app.out.print(result.summary_markdown)
+
+
+class _DemoView:
+    """Two bars on stderr: the demo's stages, and the run going on."""
+
+    def __init__(self, app: AppContext):
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+        self._quiet = app.verbosity < 0
+        self._bar = Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.fields[info]}"),
+                             TimeElapsedColumn(), console=app.err, auto_refresh=False)
+        self._stages = None
+        self._run = None
+        self._last = 0.0
+
+    def __enter__(self):
+        if not self._quiet:
+            self._bar.start()
+        return self
+
+    def __exit__(self, *exc):
+        if not self._quiet:
+            self._bar.stop()
+
+    def stage(self, index: int, total: int, text: str) -> None:
+        if self._quiet:
+            return
+        if self._stages is None:
+            self._stages = self._bar.add_task("demo", total=total, info="")
+            self._run = self._bar.add_task("  run", total=1.0, info="")
+        self._bar.update(self._stages, completed=index, info=f"{index + 1}/{total} {text}")
+        self._bar.update(self._run, completed=0, total=1.0, info="")
+        self._bar.refresh()
+
+    def run(self, p) -> None:
+        import time
+
+        if self._quiet or self._run is None:
+            return
+        now = time.monotonic()
+        if now - self._last < 0.2 and p.k < p.n:
+            return
+        self._last = now
+        self._bar.update(self._run, completed=p.t_s, total=max(p.duration_s, 1e-9),
+                         info=f"{p.phase} t {p.t_s:5.1f}/{p.duration_s:.1f} s")
+        self._bar.refresh()
+
+
+COMMANDS: list = [fit_cmd, tune_cmd, report_cmd, export_cmd, demo_cmd]
