@@ -12,10 +12,14 @@ drives it further that way, the integral and fractional-integral terms are
 not advanced that sample (their states and output are held).
 
 Bumpless start: ``reset(measurement, output)`` makes the first command equal
-``output``: on the first update every operator is preloaded with the states of
-its first input held constant (no derivative kick), and the first integral
-term is set so that the total equals ``output``. ``reset()`` without a
-measurement starts from zero states.
+``output`` (clamped to the limits): on the first update every operator is
+preloaded with the states of its first input held constant (no derivative
+kick), and the first integral term takes the difference, put on its slowest
+mode (a fractional integral) or its accumulator (an integer one), so that it
+fades with the integral's own dynamics instead of jumping. Without an
+integral term only the derivative kick is avoided. ``reset()`` without a
+measurement starts from zero states. The runner starts its runs after an
+approach ramp, so the first error is small and so is the offset.
 
 A non-finite reference or measurement raises RunFailed (the states are left
 untouched), so that the runner stops the run instead of commanding NaN.

@@ -36,7 +36,7 @@ Methods
   (scipy.optimize.least_squares) on the complex log error
   log(H(jw) / (jw)^a), whose real part is the magnitude error (Np) and whose
   imaginary part is the phase error (rad). For s^0.5 on [1e-2, 1e2] with 11
-  states it reaches about 0.001 dB / 0.01 deg (tests/test_approx.py).
+  states it reaches 0.004 dB / 0.015 deg (tests/test_approx.py).
 * :func:`tustin` -- maps a continuous approximation to discrete time with the
   bilinear transform, prewarped so that the discrete response equals the
   continuous one exactly at w0 (rad/s).
