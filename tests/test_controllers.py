@@ -322,3 +322,15 @@ def test_derivative_filter_multiplies_by_a_tustin_first_order_roll_off():
     w = np.logspace(-1, 3, 40)
     roll = sig.freqz(bz, az, worN=w * ts)[1]
     assert np.max(np.abs(filt.discrete_freqresp(w) / (plain.discrete_freqresp(w) * roll) - 1)) < 1e-9
+
+
+def test_pid_with_a_fitted_derivative_is_accurate_in_band():
+    params = ControllerParams(type="pid", kp=6.786, ki=0.07022, kd=0.0216, implementation=Implementation(method="fit"))
+    c = SumOfPowersController(params)
+    w = np.logspace(-1, math.log10(300.0), 300)
+    ideal = 6.786 + 0.07022 / (1j * w) + 0.0216 * 1j * w
+    ratio = c.discrete_freqresp(w) / ideal
+    assert np.max(np.abs(20 * np.log10(np.abs(ratio)))) < 0.05
+    assert np.max(np.abs(np.degrees(np.angle(ratio)))) < 0.3
+    with pytest.raises(BadInput):
+        SumOfPowersController(params.replace(implementation=Implementation(method="oustaloup")))

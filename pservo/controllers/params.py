@@ -33,8 +33,8 @@ DEFAULT_U_MAX = 5.0  #: V relative to centre (valve 10 V)
 
 #: Implementation methods of fractional operators (see realise.py).
 METHODS = ("fit", "oustaloup", "refined-oustaloup", "grunwald-letnikov")
-#: Implementation method of the classic PID.
-PID_METHODS = ("tustin",)
+#: Implementation methods of the classic PID (its derivative also by a fit, if asked).
+PID_METHODS = ("tustin", "fit")
 TYPES = ("pid", "fopid", "terms")
 
 
@@ -64,7 +64,7 @@ class Implementation:
                 raise BadInput(f"implementation {name} must be a finite number, got {value!r}")
         if self.tolerance_db < 0 or self.tolerance_deg < 0:
             raise BadInput("implementation tolerances must be >= 0 (0: always use order states)")
-        if kind != "pid":
+        if self.method != "tustin":
             if not (0 < self.w_low < self.w_high):
                 raise BadInput(f"implementation band must satisfy 0 < w_low < w_high, got [{self.w_low}, {self.w_high}] rad/s")
             if self.w_high >= math.pi / ts:

@@ -31,8 +31,10 @@ Methods (``[implementation] method``):
   w_0 = 1, w_j = w_{j-1} (1 - (a + 1)/j) (Podlubny 1999, ch. 7), first order in
   ts; ``memory`` = L samples (short-memory principle), 0 = full memory (cost
   grows with every sample: shown in the bench to say why it is not used).
-* ``tustin`` (pid): trapezoidal integral and Tustin of Kd w_f s / (s + w_f),
-  w_f = ``derivative_filter`` (default 1000 rad/s).
+* ``tustin`` (pid, its default): trapezoidal integral and Tustin of
+  Kd w_f s / (s + w_f), w_f = ``derivative_filter`` (default 1000 rad/s:
+  0.56 dB / 10 deg off the ideal PID at 300 rad/s, 3 states). A pid may also
+  use ``fit`` for its derivative (within 0.05 dB / 0.3 deg on the band).
 
 Realisation: a cascade of first-order sections (the real-root special case
 of second-order sections) in the scaled form
@@ -158,11 +160,7 @@ def design_operator(a: float, ts: float, impl: Implementation) -> OperatorDesign
         scale = ts ** (-a)
         return OperatorDesign(a, ts, "gl", gl_weights=tuple(scale * x for x in weights), full_memory=impl.memory == 0)
 
-    integrator = False
-    rest = a
-    if method == "tustin" or a <= -1:
-        if a <= -1:
-            integrator, rest = True, a + 1.0
+    integrator, rest = (True, a + 1.0) if a <= -1 else (False, a)
     parts: list[RationalApprox] = []
     w_f = impl.derivative_filter
     if method == "tustin":
