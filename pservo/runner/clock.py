@@ -28,7 +28,7 @@ class VirtualClock:
 
     paced = False
 
-    def start(self) -> None:
+    def start(self, delay_s: float = 0.0) -> None:
         pass
 
     def wait(self, k: int) -> float:
@@ -45,9 +45,9 @@ class DeadlineClock:
         self.spin = float(spin_s)
         self._t0 = 0.0
 
-    def start(self) -> None:
-        """Anchor the schedule: deadline k is ``now + k ts`` (tick 0 is the one just done)."""
-        self._t0 = time.perf_counter()
+    def start(self, delay_s: float = 0.0) -> None:
+        """Anchor the schedule: deadline k is ``now + delay_s + k ts`` (tick 0 is the one just done)."""
+        self._t0 = time.perf_counter() + delay_s
 
     def wait(self, k: int) -> float:
         deadline = self._t0 + k * self.ts

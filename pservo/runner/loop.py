@@ -39,6 +39,8 @@ from pservo.store.runfile import SIGNALS, RunFile, iso_utc
 
 #: longest stretch of run time between two writes to the file (s), design.md
 FLUSH_EVERY_S = 0.2
+#: the paced schedule starts this long after tick 0 (s), time to record where it starts
+SCHEDULE_DELAY_S = 5e-3
 #: a paced loop with ts up to this (s) writes a block in WRITE_STEPS ticks
 STEPPED_WRITE_MAX_TS = 5e-3
 WRITE_STEPS = len(SIGNALS) + 4  # the signals, the three event fields, the flush
@@ -160,14 +162,15 @@ def run_loop(
             elif stepped and runfile.pending:
                 runfile.write_step()
             device.advance(ts)
-            if k == 0:
+            if k == 0 and paced:
                 # The schedule starts after the first tick, whose first-time costs
-                # (JIT compilation, caches, the first file writes) are not the loop's.
-                clock.start()
-                if paced:  # run time t is wall time clock_origin_unix + t (s since the epoch)
-                    origin = time.time()
-                    runfile.set_attrs(clock_origin_unix=origin, clock_origin=iso_utc(
-                        datetime.datetime.fromtimestamp(origin, datetime.timezone.utc)))
+                # (JIT compilation, caches, the first file writes) are not the loop's,
+                # and a little later still, for writing where it starts: run time t
+                # is wall time clock_origin_unix + t (s since the epoch).
+                origin = time.time() + SCHEDULE_DELAY_S
+                clock.start(SCHEDULE_DELAY_S)
+                runfile.set_attrs(clock_origin_unix=origin, clock_origin=iso_utc(
+                    datetime.datetime.fromtimestamp(origin, datetime.timezone.utc)))
             if stop.requested:
                 status, reason = "aborted", stop.reason
                 break
