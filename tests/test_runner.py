@@ -290,3 +290,48 @@ def test_a_run_too_long_to_keep_in_memory_is_refused(tmp_path):
     with pytest.raises(BadInput, match="samples, more than"):
         _track(tmp_path, dev, PController(4.0, ts=1e-5), ref="sine", amplitude=0.05, offset=0.25, duration=60.0, ts=1e-5)
     assert dev.commands == [] and list(tmp_path.iterdir()) == []
+
+
+class Drifting(Integrator):
+    """A load pushes the piston up at drift_m_s, stronger than the loop can hold."""
+
+    def __init__(self, drift_m_s, **kw):
+        super().__init__(**kw)
+        self.drift = drift_m_s
+
+    def _advance(self, dt):
+        super()._advance(dt)
+        self.x += self.drift * dt
+
+
+def test_leaving_the_soft_limits_fails_the_run(tmp_path):
+    # reference 0.53 m, limit 0.55 m; a P loop of 0.1 V/m cannot hold a 1 m/s drift: the
+    # piston crosses the limit with an error of about 0.02 m, far below max_error_m
+    dev = Drifting(1.0, x0=0.53)
+    result = _track(tmp_path, dev, PController(0.1), ref="step", amplitude=0.0, offset=0.53)
+    assert result.status == "failed" and result.reason.startswith("left the soft limits")
+    rec = open_run(result.path)
+    assert rec.signals["position"][-2] <= RIG.limits.position_max_m < rec.signals["position"][-1] + 1e-3
+    assert rec.signals["valve"][-1] == 5.0
+
+
+class Unplugged(Integrator):
+    """Every command fails from fail_at on (the bus is gone), centring included."""
+
+    def _write(self, valve_v):
+        if self.fail_at is not None and self.t >= self.fail_at:
+            raise DeviceError("bus-off")
+        super()._write(valve_v)
+
+    def _read(self):
+        return Sample(t=self.t, position=self.x)
+
+
+def test_a_device_that_cannot_be_centred_says_so(tmp_path):
+    result = _track(tmp_path, Unplugged(fail_at=1.2), PController(4.0), amplitude=0.05, offset=0.25)
+    assert result.status == "failed"
+    assert "DeviceError: bus-off" in result.reason and "centring the valve failed" in result.reason
+    rec = open_run(result.path)
+    assert rec.status == "failed" and "centring the valve failed" in rec.reason
+    # the last sample records the centring command; the reason says it did not reach the valve
+    assert rec.signals["valve"][-1] == 5.0
