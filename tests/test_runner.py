@@ -335,3 +335,13 @@ def test_a_device_that_cannot_be_centred_says_so(tmp_path):
     assert rec.status == "failed" and "centring the valve failed" in rec.reason
     # the last sample records the centring command; the reason says it did not reach the valve
     assert rec.signals["valve"][-1] == 5.0
+
+
+def test_sample_time_must_match_a_lockstep_device(tmp_path):
+    class Lockstep(Integrator):
+        lockstep_step_s = 1e-3
+
+    dev = Lockstep()
+    with pytest.raises(BadInput, match="lockstep"):
+        _track(tmp_path, dev, PController(4.0, ts=2e-3), ref="sine", amplitude=0.05, offset=0.25, ts=2e-3)
+    assert dev.commands == [] and list(tmp_path.iterdir()) == []

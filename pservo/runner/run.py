@@ -129,6 +129,9 @@ def execute_plan(
 
             dev, owned = open_device(device, rig_path, seed, realtime=False), True
         try:
+            step = getattr(dev, "lockstep_step_s", None)  # a lockstep node steps its plant this much per command
+            if step is not None and abs(step - plan.ts) > 1e-9 * plan.ts:
+                raise BadInput(f"the device steps {step:g} s per sample (lockstep), the run's sample time is {plan.ts:g} s")
             start = dev.read().position
             check_start(start, rig.limits)
             full = plan.with_approach(start)
