@@ -20,9 +20,11 @@ Methods (all on w = log s, so that the principal sheet is the strip
   below 0.5 rad (so the winding number is exact); phi = pi counts the poles on
   the sheet, phi = pi/2 the unstable ones.  Independent of any root finder.
 * :func:`poles`: integer orders: eigenvalues of the companion matrix
-  (``numpy.roots``). Other orders: Newton's method in w from a grid of seeds
-  over the rectangle (vectorised), polished to machine precision, de-duplicated,
-  and checked against the argument-principle count (denser seeds if short).
+  (``numpy.roots``). Other orders: the rectangle is bisected along log |s|
+  (argument principle on each half) into pieces at most e^2 wide that hold
+  zeros; Newton's method in w runs from a grid of seeds over those pieces
+  (vectorised), de-duplicated and checked against the count (denser seeds
+  if short).
   Accuracy: relative residual |D(p)| / sum |a_k p^alpha_k| <= 1e-13 for simple
   zeros.  Zeros within 0.05 rad of the negative real axis (a slow, nearly real
   pole of a loop whose low-frequency terms are integer) are not listed: they
@@ -101,6 +103,31 @@ def _g(a: np.ndarray, alpha: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.
     return e @ a, e @ (a * alpha), np.abs(e) @ np.abs(a)
 
 
+def _winding(a: np.ndarray, alpha: np.ndarray, u0: float, u1: float, phi: float) -> int:
+    """Zeros of g in the w-rectangle [u0, u1] x (-phi, phi), by the argument principle:
+    the boundary is sampled until every phase step is below 0.5 rad."""
+    corners = np.array([u0 - 1j * phi, u1 - 1j * phi, u1 + 1j * phi, u0 + 1j * phi, u0 - 1j * phi])
+    n = 256
+    while True:
+        path = np.concatenate(
+            [np.linspace(corners[i], corners[i + 1], n, endpoint=False) for i in range(4)] + [corners[-1:]]
+        )
+        g, _, scale = _g(a, alpha, path)
+        if np.any(np.abs(g) <= 1e-13 * scale):
+            raise RunFailed(f"a pole lies on the boundary of the counting region (|arg s| = {phi:g} or |s| = {math.exp(u0):g}, {math.exp(u1):g})")
+        steps = np.angle(g[1:] / g[:-1])
+        if np.max(np.abs(steps)) < 0.5:
+            return int(round(np.sum(steps) / (2 * math.pi)))
+        if n >= 2**16:
+            raise RunFailed(f"a pole lies on or near the boundary of the counting region (|arg s| = {phi:g})")
+        n *= 4
+
+
+def _log_range(terms: Terms) -> tuple[float, float]:
+    r_lo, r_hi = zero_bounds(terms)
+    return math.log(r_lo) - 0.5, math.log(r_hi) + 0.5
+
+
 def count_zeros(terms: Terms, phi: float = math.pi) -> int:
     """Number of zeros of sum a_k s^alpha_k with 0 < |s| and |arg s| < phi (phi <= pi),
     counted with multiplicity, by the argument principle (see the module docstring).
@@ -110,23 +137,32 @@ def count_zeros(terms: Terms, phi: float = math.pi) -> int:
     a, alpha, _ = _shifted(terms)
     if len(a) < 2:
         return 0
-    r_lo, r_hi = zero_bounds(terms)
-    u0, u1 = math.log(r_lo) - 0.5, math.log(r_hi) + 0.5
-    corners = np.array([u0 - 1j * phi, u1 - 1j * phi, u1 + 1j * phi, u0 + 1j * phi, u0 - 1j * phi])
-    n = 512
-    while True:
-        path = np.concatenate(
-            [np.linspace(corners[i], corners[i + 1], n, endpoint=False) for i in range(4)] + [corners[-1:]]
-        )
-        g, _, scale = _g(a, alpha, path)
-        if np.any(np.abs(g) <= 1e-13 * scale):
-            raise RunFailed(f"a pole lies on the boundary |arg s| = {phi:g} of the counting region")
-        steps = np.angle(g[1:] / g[:-1])
-        if np.max(np.abs(steps)) < 0.5:
-            return int(round(np.sum(steps) / (2 * math.pi)))
-        if n >= 2**16:
-            raise RunFailed(f"a pole lies on or near the boundary |arg s| = {phi:g} of the counting region")
-        n *= 4
+    return _winding(a, alpha, *_log_range(terms), phi)
+
+
+def _boxes(a, alpha, u0: float, u1: float, phi: float, count: int, width: float = 2.0):
+    """Split [u0, u1] (log |s|) by bisection into pieces no wider than ``width``
+    that hold zeros, with their counts (argument principle on each piece)."""
+    todo, done = [(u0, u1, count)], []
+    while todo:
+        lo, hi, n = todo.pop()
+        if n == 0:
+            continue
+        if hi - lo <= width:
+            done.append((lo, hi, n))
+            continue
+        for frac in (0.5, 0.43, 0.57, 0.37):  # a split through a zero cannot be counted: move it
+            mid = lo + frac * (hi - lo)
+            try:
+                left = _winding(a, alpha, lo, mid, phi)
+                break
+            except RunFailed:
+                continue
+        else:
+            done.append((lo, hi, n))
+            continue
+        todo += [(lo, mid, left), (mid, hi, n - left)]
+    return done
 
 
 def _newton_w(a, alpha, w, iterations=80):
@@ -163,13 +199,15 @@ def _fo_zeros(terms: Terms) -> np.ndarray:
         raise RunFailed("poles cluster near the negative real axis; cannot count them")
     if expected == 0:
         return np.zeros(0, dtype=complex)
-    r_lo, r_hi = zero_bounds(terms)
-    u0, u1 = math.log(r_lo), math.log(r_hi)
+    boxes = _boxes(a, alpha, *_log_range(terms), phi, expected)
     for density in (4, 12, 36):
-        nu = max(8, int((u1 - u0) * density))
-        nv = max(12, 3 * density)
-        uu, vv = np.meshgrid(np.linspace(u0, u1, nu), np.linspace(-phi, phi, nv))
-        w = _newton_w(a, alpha, (uu + 1j * vv).ravel())
+        seeds = []
+        for lo, hi, _ in boxes:
+            uu, vv = np.meshgrid(
+                np.linspace(lo, hi, max(6, int((hi - lo) * density))), np.linspace(-phi, phi, max(12, 3 * density))
+            )
+            seeds.append((uu + 1j * vv).ravel())
+        w = _newton_w(a, alpha, np.concatenate(seeds))
         g, _, scale = _g(a, alpha, w)
         good = (np.abs(g) <= 1e-10 * scale) & (np.abs(w.imag) < phi)
         found: list[complex] = []
