@@ -80,7 +80,7 @@ class Plan:
         marks = [(k + shift, code, text) for k, code, text in self.marks]
         i0, i1 = self.test[0] + shift, self.test[1] + shift
         plan = replace(self, reference=np.concatenate([lead, self.reference]), phases=phases, marks=marks, test=(i0, i1))
-        plan.description = _shift_description(self.description, shift, self.ts, position_m, plan)
+        plan.description = _shift_description(self.description, shift, position_m, plan)
         plan.attrs = _shift_attrs(self.attrs, shift, self.ts, plan)
         return plan
 
@@ -90,7 +90,7 @@ def _window_json(plan: Plan) -> dict:
     return {"test_window_s": [t0, t1], "test_window_samples": [plan.test[0], plan.test[1]]}
 
 
-def _shift_description(desc: dict, shift: int, ts: float, position_m: float, plan: Plan) -> dict:
+def _shift_description(desc: dict, shift: int, position_m: float, plan: Plan) -> dict:
     out = json.loads(json.dumps(desc))
     out["approach"] = dict(plan.approach, from_m=float(position_m), to_m=plan.start_m, samples=shift)
     out.update(_window_json(plan))
