@@ -1,0 +1,88 @@
+"""Reports from run files written with the real writer: the Table 1 layout,
+json and csv, and interrupted or failed runs never averaged in."""
+
+import json
+
+import numpy as np
+import pytest
+
+from pservo.analysis import report
+from pservo.store.runfile import RunFile
+
+
+def _run(tmp, kind="track", ref="sine", device=None, controller="pid", ise=1e-3, status="complete", n=101):
+    device = device or {"kind": "model", "model": "H", "valve": {"centre_v": 5.0}}
+    attrs = {"test_window_s": [1.0, 2.4], **({"ref": ref} if ref else {})}
+    rf = RunFile.create(tmp, kind, device=device, rig={}, protocol={"controller": controller},
+                        controller={"type": controller}, seed=1, attrs=attrs)
+    t = np.arange(n) * 1e-3
+    block = np.vstack([t, np.full(n, 0.3), np.full(n, 0.3), np.full(n, 5.0), np.full(n, np.nan),
+                       np.full(n, np.nan), np.full(n, np.nan)])
+    rf.append(block)
+    rf.set_metrics({"ise": ise, "iae": 2 * ise, "max_abs_error": 0.01})
+    if status != "running":  # "running": the writer "dies" (file left as is)
+        rf.close(status, "" if status == "complete" else "soft limit left")
+    else:
+        rf._h5.close()
+    return rf.path
+
+
+def test_simulation_table_is_plant_by_controller(tmp_path):
+    paths = [
+        _run(tmp_path, ref="sine", controller="pid", ise=4e-3),
+        _run(tmp_path, ref="sine", controller="fopid", ise=2e-4),
+        _run(tmp_path, ref="sine", controller="fopid", ise=1e-4),  # two runs in one cell: mean
+        _run(tmp_path, ref="step", device={"kind": "model", "model": "calibrations/laski/H_fo.toml"}, ise=1.4e-2),
+        _run(tmp_path, ref="step", controller="pid", ise=9.0, status="running"),  # interrupted: not averaged
+    ]
+    rows = report.rows_of(paths)
+    assert rows[-1]["status"] == "interrupted" and rows[-1]["ise"] is None
+    (sim,) = [t for t in report.tables(rows) if t.title.startswith("Simulation")]
+    assert sim.columns == ["reference", "H + fopid", "H + pid", "H_fo + pid", "time (s)"]
+    assert [r[0] for r in sim.rows] == ["sine", "step"]  # the paper's order
+    assert sim.values[("sine", "H + fopid")] == pytest.approx(1.5e-4)
+    assert sim.rows[0][1] == "0.00015 (n=2)"
+    assert sim.values[("step", "H_fo + pid")] == pytest.approx(1.4e-2)
+    assert "[interrupted]" in sim.rows[1][2] and ("step", "H + pid") not in sim.values
+
+
+def test_rig_table_names_the_lower_ise_and_json_keys(tmp_path):
+    sim = {"kind": "sim", "valve": {"centre_v": 5.0}}
+    paths = [
+        _run(tmp_path, ref="ramp", device=sim, controller="pid", ise=7e-5),
+        _run(tmp_path, ref="ramp", device=sim, controller="fopid", ise=5e-5),
+        _run(tmp_path, ref="sine", device=sim, controller="fopid", ise=1.0, status="failed"),
+        _run(tmp_path, kind="warmup", ref=None, device=sim),
+    ]
+    rows = report.rows_of(paths)
+    tables = report.tables(rows)
+    rig = tables[0]
+    assert rig.title.startswith("Rig (sim)")
+    assert rig.columns[-1] == "lowest ISE"
+    ramp = [r for r in rig.rows if r[0] == "ramp"][0]
+    assert ramp[-1] == "fopid"
+    sine = [r for r in rig.rows if r[0] == "sine"][0]
+    assert "[failed]" in sine[1] and sine[-1] == "-"
+    assert tables[-1].title == "Other runs" and tables[-1].rows[0][1] == "warmup"
+    data = json.loads(report.to_json(rows))
+    assert [set(d) for d in data] == [set(report.ROW_KEYS)] * 4
+    assert data[0]["ise"] == pytest.approx(7e-5) and data[0]["duration"] == pytest.approx(1.4)
+    assert data[2]["status"] == "failed" and data[2]["ise"] is None
+    assert data[3]["ref"] is None and data[3]["controller"] is None
+    csv_lines = report.to_csv(rows).splitlines()
+    assert csv_lines[0] == ",".join(report.ROW_KEYS) and len(csv_lines) == 5
+
+
+def test_cli_report_formats_and_figures(tmp_path):
+    from click.testing import CliRunner
+
+    from pservo.cli.main import cli
+
+    p = _run(tmp_path, ref="sine", controller="pid", ise=4e-3)
+    res = CliRunner().invoke(cli, ["report", str(p), "--format", "json"])
+    assert res.exit_code == 0 and json.loads(res.output)[0]["ise"] == pytest.approx(4e-3)
+    res = CliRunner().invoke(cli, ["report", str(p), "--figures", str(tmp_path / "fig")])
+    assert res.exit_code == 0 and "H + pid" in res.output
+    assert (tmp_path / "fig" / f"{p.stem}.png").stat().st_size > 1000
+    res = CliRunner().invoke(cli, ["report", str(tmp_path / "nothing.h5")])
+    assert res.exit_code == 2
