@@ -92,7 +92,7 @@ def accuracy_table() -> None:
 def _median_update_us(c, history: int, preload_gl: bool = False) -> float:
     c.reset()
     rng = np.random.default_rng(1)
-    e = list(0.01 * np.sin(np.arange(history + 10_000) * 0.003) + rng.normal(0, 1e-4, history + 10_000))
+    e = (0.01 * np.sin(np.arange(history + 10_000) * 0.003) + rng.normal(0, 1e-4, history + 10_000)).tolist()
     if preload_gl:  # the state after `history` samples: the (capped) input history
         for op in c.operators:
             keep = history if op.design.full_memory else min(history, len(op.w) - 1)

@@ -92,7 +92,7 @@ class SumOfPowersController(Controller):
     def _bumpless(self, e: float, measurement: float) -> None:
         _, output = self._pending
         self._pending = None
-        d_in = -measurement if self._on_measurement else e
+        d_in = -float(measurement) if self._on_measurement else e
         d_sum = 0.0
         for op in self._ders:
             op.preload(d_in)
@@ -109,12 +109,13 @@ class SumOfPowersController(Controller):
     def update(self, reference: float, measurement: float) -> float:
         if self._ints is None:
             self._build()
-        e = reference - measurement
+        # as a Python float: numpy scalars would make every operation below ~2x slower
+        e = float(reference - measurement)
         if e - e != 0.0:  # NaN or infinite: never let it reach the states or the valve
             raise RunFailed(f"controller input is not finite (reference {reference}, measurement {measurement})")
         if self._pending is not None:
             self._bumpless(e, measurement)
-        x_d = -measurement if self._on_measurement else e
+        x_d = -float(measurement) if self._on_measurement else e
         d = 0.0
         # inline of OperatorState.advance (the same arithmetic): the hot path
         for op, v, r, c, idx, k, half_ts in self._d_plan:
