@@ -120,3 +120,14 @@ def test_argument_principle_counts_match_polynomial_roots():
 def test_matignon_rejects_non_commensurate_high_degree():
     with pytest.raises(BadInput, match="degree"):
         matignon(closed(H_FO, FOPID))
+
+
+def test_random_pid_loops_agree_with_python_control():
+    rng = np.random.default_rng(5)
+    for plant in (G, H):
+        p = parse(plant)
+        for _ in range(15):
+            kp, ki, kd = rng.uniform(0.1, 40), rng.uniform(0, 40), rng.uniform(0, 0.5)
+            c = parse(f"{kp} + {ki}/s + {kd}*s")
+            ref = control.poles(control.feedback(p.to_control() * c.to_control()))
+            assert is_stable((p * c).feedback()) == bool(np.all(ref.real < 0))

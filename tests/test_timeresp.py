@@ -224,3 +224,29 @@ def test_scalar_and_negative_times():
 def test_bad_input(call):
     with pytest.raises(BadInput):
         call()
+
+
+def test_lightly_damped_fo_loop_against_direct_bromwich_integral():
+    # a random FOPID on H_FO whose loop has poles at -0.0416 +- 40.53j (damping 0.001).
+    # Reference: the Bromwich integral on the line Re s = 0.5 as a Fourier cosine
+    # integral, y(t) = (2 e^(0.5 t) / pi) int_0^inf Re F(0.5 + j w) cos(w t) dw
+    # (QUADPACK QAWF, scipy.integrate.quad). mpmath's de Hoog and Talbot (40 digits)
+    # agree at 2 s but return 0.99976 at 6 s: their contours miss the ringing.
+    from scipy.integrate import quad
+
+    kp, ki, kd, lam, mu = 22.630041949376718, 16.144299396578347, 0.32973171649909216, 1.1826430551426066, 0.4547922439374675
+    h = parse("2.317/(s*(0.00208*s^1.717+0.02287*s^0.978+1))")
+    loop = (h * parse(f"{kp}+{ki}*s^-{lam}+{kd}*s^{mu}")).feedback()
+
+    def laplace(s):
+        hs = 2.317 / (s * (0.00208 * s**1.717 + 0.02287 * s**0.978 + 1))
+        cs = kp + ki * s ** (-lam) + kd * s**mu
+        return hs * cs / (1 + hs * cs) / s
+
+    t = np.array([0.3, 2.0, 6.0])
+    ref = []
+    for x in t:
+        val, _ = quad(lambda w: laplace(0.5 + 1j * w).real, 0, np.inf, weight="cos", wvar=x, limlst=200, limit=400)
+        ref.append(2 * math.exp(0.5 * x) / math.pi * val)
+    np.testing.assert_allclose(step_response(loop, t), ref, atol=1e-7)
+    assert ref[2] > 1.4  # still ringing at 6 s
