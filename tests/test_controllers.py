@@ -211,6 +211,18 @@ def test_file_round_trip(tmp_path):
         ('type = "lqr"\n', "type"),
         ('type = "fopid"\nkp = "one"\n', "kp"),
         ('type = "fopid"\nkpp = 1.0\n', "kpp"),
+        ('type = "fopid"\nkp = 1.0\n[implementation]\norder = 0\n', "order"),
+        ('type = "fopid"\nkp = 1.0\n[implementation]\nmemory = -1\n', "memory"),
+        ('type = "fopid"\nkp = 1.0\n[implementation]\nderivative_filter = -5.0\n', "derivative_filter"),
+        ('type = "fopid"\nkp = 1.0\n[implementation]\nw_low = 10.0\nw_high = 1.0\n', "w_low"),
+        ('type = "fopid"\nkp = 1.0\n[implementation]\nspeed = 1\n', "speed"),
+        ('type = "fopid"\nkp = 1.0\nu_min = 2.0\nu_max = 1.0\n', "u_min"),
+        ('type = "fopid"\nkp = 1.0\nderivative_on = "reference"\n', "derivative_on"),
+        ('type = "pid"\nkp = 1.0\nlam = 0.5\n', "lam"),
+        ('type = "terms"\n', "terms"),
+        ('type = "terms"\nterms = [[1.0, 2.5]]\n', "outside"),
+        ('type = "fopid"\nkp = true\n', "kp"),
+        ("", "type"),
     ],
 )
 def test_bad_files_are_one_line_bad_input(tmp_path, text, fragment):
