@@ -83,6 +83,8 @@ CASES = {
         ControllerParams(type="fopid", kp=7.609, ki=29.365, lam=0.011, kd=0.799, mu=1.134,
                          implementation=Implementation(method="grunwald-letnikov", memory=300))
     ),
+    "p": lambda: load_controller("4"),
+    "pd-fractional": lambda: load_controller("2+0.05*s^0.6"),
     "refined-oustaloup": lambda: SumOfPowersController(
         ControllerParams(type="fopid", kp=7.609, ki=29.365, lam=0.011, kd=0.799, mu=1.134,
                          implementation=Implementation(method="refined-oustaloup", order=7))
@@ -105,7 +107,7 @@ def test_c_matches_python(tmp_path, case, precision, tol):
     u_c = compile_and_run(tmp_path, ctrl, precision, ref, meas)
     assert len(u_c) == len(u_py) == 10_000
     saturated = np.mean(np.abs(u_py) >= 5.0)
-    assert case in ("terms-on-measurement",) or saturated > 0.001  # the limits were reached
+    assert case in ("terms-on-measurement", "p", "pd-fractional") or saturated > 0.001  # the limits were reached
     # max relative difference, relative to the signal's size (|u| crosses zero)
     rel = np.max(np.abs(u_c - u_py)) / np.max(np.abs(u_py))
     assert rel <= tol
