@@ -56,7 +56,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import least_squares
 
-from pservo.errors import BadInput
+from pservo.errors import BadInput, RunFailed
 from pservo.fractional.fotf import FOTF
 
 #: Points of the log-spaced grid on which errors are measured (edges included).
@@ -454,6 +454,8 @@ def fit_power(
         residual, x0, jac=jacobian, bounds=(lower, upper), method="trf", x_scale="jac", max_nfev=300
     )
     x = sol.x
+    if not np.all(np.isfinite(x)):
+        raise RunFailed(f"the least-squares fit of s^{a:g} over [{w_low:g}, {w_high:g}] rad/s did not converge")
     if ts is None:
         vz, vp = np.exp(x[:n]), np.exp(x[n : 2 * n])
         return RationalApprox(-vz, -vp, float(np.exp(x[-1])), FOTF.s_power(a), w_low, w_high, f"fit(n={n})")
@@ -678,4 +680,6 @@ def approximate_system(
             residues.extend([r, r.conjugate()])
             k += 2
     d = float(x[m])
+    if not (np.all(np.isfinite(poles)) and np.all(np.isfinite(residues)) and math.isfinite(d)):
+        raise RunFailed(f"vector fitting of {system} over [{w_low:g}, {w_high:g}] rad/s did not converge")
     return PoleResidueApprox(poles, np.array(residues), d, system, w_low, w_high, f"vector-fitting(n={order})")
