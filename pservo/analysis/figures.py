@@ -128,10 +128,12 @@ def ise_map_figure(lam, mu, values, path, best=None) -> Path:
     return _save(fig, path)
 
 
-def report_figures(paths, out_dir) -> list[Path]:
+def report_figures(paths, out_dir, fits: dict | None = None) -> list[Path]:
     """Every figure that applies to the runs: track plots, step fits, Bode of the DFT fits.
 
-    Identification runs that cannot be fitted (interrupted, too short) are skipped."""
+    ``fits``: run path -> fit results already made (pservo.analysis.fit.fit_run),
+    used instead of fitting again. Identification runs that cannot be fitted
+    (interrupted, too short) are skipped."""
     from pservo.analysis.fit import fit_run, fo_response, int_response
     from pservo.errors import PservoError
     from pservo.store.runfile import open_run
@@ -144,17 +146,19 @@ def report_figures(paths, out_dir) -> list[Path]:
         if record.kind == "track" and len(record.signals.get("t", ())) > 1:
             written.append(track_figure(record, out_dir / f"{stem}.png"))
         elif record.kind == "identify-step":
+            done = {f.method: f for f in (fits or {}).get(Path(p), [])}
             try:
-                res = fit_run(record, "tf3")
+                res = done.get("tf3") or fit_run(record, "tf3")
             except PservoError:
                 continue
             e = res.extra
             written.append(step_fit_figure(e["t"], e["reference"], e["position"], e["yhat"], res.fit_percent,
                                            res.expression, out_dir / f"{stem}-step-fit.png"))
         elif record.kind == "identify-dft":
+            done = {f.method: f for f in (fits or {}).get(Path(p), [])}
             try:
-                fi = fit_run(record, "int")
-                fo = fit_run(record, "fo")
+                fi = done.get("int") or fit_run(record, "int")
+                fo = done.get("fo") or fit_run(record, "fo")
             except PservoError:
                 continue
             pi = [fi.parameters[k] for k in ("K", "T1", "T2")]

@@ -127,13 +127,16 @@ def fit_tf3(reference: np.ndarray, position: np.ndarray, ts: float) -> FitResult
     def residuals(p):
         return _tf3_response(p, r, ts, y0) - y
 
+    # A small grid of starts guards against local minima: a few steps from
+    # each, then the best one to convergence.
     best = None
-    for Tw in (0.02, 0.05, 0.1):  # a small grid of starts guards against local minima
+    for Tw in (0.02, 0.05, 0.1):
         for Tp in (0.02, 0.08):
             x0 = np.array([1.0, Tw, 0.7, Tp])
-            sol = optimize.least_squares(residuals, x0, bounds=(_TF3_LOWER, _TF3_UPPER), x_scale="jac", max_nfev=400)
+            sol = optimize.least_squares(residuals, x0, bounds=(_TF3_LOWER, _TF3_UPPER), x_scale="jac", max_nfev=15)
             if best is None or sol.cost < best.cost:
                 best = sol
+    best = optimize.least_squares(residuals, best.x, bounds=(_TF3_LOWER, _TF3_UPPER), x_scale="jac", max_nfev=400)
     p = best.x
     yhat = _tf3_response(p, r, ts, y0)
     sig = _uncertainties(best.jac, best.fun)

@@ -120,6 +120,8 @@ def run_demo(
         plant = result.fits.get("fo") or result.fits.get("int")
         controllers = {"pid": "pid", "fopid": "fopid"}
         refs = track_references(1e-3)
+        if fast:  # the first 3 s of each reference, fewer simplex steps
+            refs = {k: v[:3000] for k, v in refs.items()}
         for c in ("pid", "fopid"):
             stage(stages[4 if c == "pid" else 5])
             if plant is None:
@@ -127,7 +129,7 @@ def run_demo(
                 continue
             try:
                 start = result.tunes["pid"].gains if c == "fopid" and "pid" in result.tunes else None
-                tr = tune(plant.tf, c, refs, 1e-3, start=start)
+                tr = tune(plant.tf, c, refs, 1e-3, start=start, max_evals=100 if fast else 600)
             except RunFailed as exc:
                 result.failed.append((f"tune {c}", str(exc)))
                 continue
@@ -159,14 +161,14 @@ def run_demo(
                 else:
                     result.failed.append((f"simulation {ref} {p} {c}", f"{r.status}: {r.reason}"))
     stage(stages[-1])
-    _report(result, out)
+    _report(result, out, fast, {r_step.path: ["tf3"], r_dft.path: ["int", "fo"]})
     result.seconds = time.perf_counter() - t0
     result.summary_markdown = _summary(result, fast)
     (out / "report.md").write_text(result.summary_markdown + "\n")
     return result
 
 
-def _report(result: DemoResult, out: Path) -> None:
+def _report(result: DemoResult, out: Path, fast: bool, fitted: dict) -> None:
     from pservo.analysis import report
     from pservo.analysis.figures import ise_map_figure, report_figures
     from pservo.analysis.loopsim import Loop
@@ -174,7 +176,10 @@ def _report(result: DemoResult, out: Path) -> None:
 
     rows = report.rows_of(result.runs)
     (out / "report.json").write_text(report.to_json(rows) + "\n")
-    report_figures(result.runs, out / "figures")
+    fits = {path: [result.fits[m] for m in methods if m in result.fits] for path, methods in fitted.items()}
+    # fast: figures of the rig runs only (the simulation study has 16 more)
+    paths = [p for p, row in zip(result.runs, rows) if not (fast and str(row["plant"]).startswith("model:"))]
+    report_figures(paths, out / "figures", fits=fits)
     fo = result.tunes.get("fopid")
     plant = result.fits.get("fo") or result.fits.get("int")
     if fo is not None and plant is not None:
@@ -182,7 +187,8 @@ def _report(result: DemoResult, out: Path) -> None:
 
         refs = track_references(1e-3)
         loop = Loop(plant.tf, 1e-3)
-        lam, mu = np.linspace(0.05, 1.0, 12), np.linspace(0.05, 1.95, 12)
+        points = 6 if fast else 12
+        lam, mu = np.linspace(0.05, 1.0, points), np.linspace(0.05, 1.95, points)
         ise_map_figure(lam, mu, ise_map(loop, refs, fo.gains, lam, mu), out / "figures" / "ise-map.png",
                        best=(fo.gains.lam, fo.gains.mu))
 
