@@ -85,3 +85,15 @@ def test_signal_aborts_with_valve_centred(tmp_path, sig):
     assert rec.signals["valve"][-1] == 5.0 and t[-1] - t[-2] == pytest.approx(1e-3)
     assert rec.events[-1][1] == "stop" and rec.events[-1][0] == t[-1]
     assert 1.5 < t[-1] < 6.0
+
+
+def test_two_ctrl_c_still_close_the_file(tmp_path):
+    proc = _start(tmp_path)
+    path = _wait_for_file(tmp_path, proc)
+    time.sleep(1.5)
+    proc.send_signal(signal.SIGINT)
+    proc.send_signal(signal.SIGINT)  # whether it lands in the loop or in the orderly stop
+    out, err = proc.communicate(timeout=20)
+    assert proc.returncode == 130, err
+    rec = open_run(path)
+    assert rec.status == "aborted" and "SIGINT" in rec.reason and rec.attrs["finished"]
