@@ -250,3 +250,28 @@ def test_lightly_damped_fo_loop_against_direct_bromwich_integral():
         ref.append(2 * math.exp(0.5 * x) / math.pi * val)
     np.testing.assert_allclose(step_response(loop, t), ref, atol=1e-7)
     assert ref[2] > 1.4  # still ringing at 6 s
+
+
+@pytest.mark.parametrize(
+    "text,closed_form",
+    [
+        ("1/(s+1)^3", lambda t: 1 - np.exp(-t) * (1 + t + t**2 / 2)),
+        ("1/(s^2+1)^2", lambda t: 1 - np.cos(t) - t * np.sin(t) / 2),  # double poles at +-j
+        ("1/(s-1)^2", lambda t: 1 + np.exp(t) * (t - 1)),  # unstable double pole
+        ("1/((s+1)^2*(s+3))", lambda t: 1 / 3 - np.exp(-t) * (0.25 + 0.5 * t) - np.exp(-3 * t) / 12),
+    ],
+)
+def test_repeated_poles_closed_forms(text, closed_form):
+    # numpy.roots splits a multiple root into a cluster ~eps^(1/m) wide; the
+    # cluster is merged into one pole of order m with its Laurent coefficients
+    t = np.linspace(0.0, 10.0, 101)
+    ref = closed_form(t)
+    np.testing.assert_allclose(step_response(parse(text), t), ref, rtol=1e-12, atol=1e-12 * np.max(np.abs(ref)))
+
+
+def test_repeated_fractional_poles_against_mpmath():
+    # (s^2.4 + 1)^2: double poles at exp(+-j pi/2.4) in the right half-plane
+    t = np.array([0.5, 1.0, 3.0])
+    with mp.workdps(30):
+        ref = [float(mp.invertlaplace(lambda s: 1 / (s * (s ** mp.mpf("2.4") + 1) ** 2), x, method="dehoog")) for x in t]
+    np.testing.assert_allclose(step_response(parse("1/(s^2.4+1)^2"), t), ref, rtol=1e-11, atol=1e-13)

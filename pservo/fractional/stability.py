@@ -216,12 +216,33 @@ def _fo_zeros(terms: Terms) -> np.ndarray:
                 found.append(complex(z))
         if len(found) >= expected:
             break
+    if len(found) < expected:  # multiple zeros: count each by the argument principle on a small circle
+        found = _with_multiplicity(a, alpha, found)
     if len(found) != expected:
         raise RunFailed(
             f"located {len(found)} of the {expected} poles on the principal sheet "
             "(repeated or clustered poles?)"
         )
     return np.exp(np.array(found))
+
+
+def _with_multiplicity(a, alpha, zeros: list[complex]) -> list[complex]:
+    """Each zero (in w = log s) repeated by its multiplicity: the winding number
+    of g on a circle of radius 0.3 x the distance to the nearest other zero
+    (at most 0.01), sampled until every phase step is below 0.5 rad."""
+    out = []
+    for i, z in enumerate(zeros):
+        gaps = [abs(z - o) for j, o in enumerate(zeros) if j != i]
+        rho = min([0.01] + [0.3 * g for g in gaps])
+        n = 64
+        while True:
+            g, _, _ = _g(a, alpha, z + rho * np.exp(2j * math.pi * np.arange(n + 1) / n))
+            steps = np.angle(g[1:] / g[:-1])
+            if np.max(np.abs(steps)) < 0.5 or n >= 2**14:
+                break
+            n *= 4
+        out += [z] * max(1, int(round(np.sum(steps) / (2 * math.pi))))
+    return out
 
 
 @dataclass(frozen=True)

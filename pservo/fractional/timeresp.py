@@ -27,9 +27,10 @@ arg s = +-pi/a, any unstable pole) can lie outside it at large t.  They are
 therefore located on the principal sheet (:mod:`pservo.fractional.stability`:
 Newton in log s, checked by the argument principle), and their principal
 parts r_p/(s - p) are subtracted from F before the inversion and added back
-exactly as r_p e^(p t), r_p = N(p) / (p^k D'(p)).  What is left is analytic off
-the negative real axis, the case the contour is optimal for.  Repeated poles
-off the negative real axis are not supported (:class:`RunFailed`).  t = 0 is
+exactly as r_p e^(p t), r_p = N(p) / (p^k D'(p)); a multiple pole of order m
+has its m Laurent coefficients subtracted and c_j t^(j-1) e^(p t) / (j-1)!
+added (:func:`_principal_parts`).  What is left is analytic off the negative
+real axis, the case the contour is optimal for.  t = 0 is
 the initial-value theorem, y(0+) = lim s F(s), s -> +inf.
 
 Measured accuracy (tests/test_timeresp.py, bench/fo_accuracy.py), uniform grid
@@ -48,7 +49,7 @@ import math
 import numpy as np
 from scipy.signal import fftconvolve
 
-from pservo.errors import BadInput, RunFailed
+from pservo.errors import BadInput
 from pservo.fractional.fotf import FOTF, Terms
 from pservo.fractional.stability import denominator_poles
 
@@ -56,17 +57,20 @@ from pservo.fractional.stability import denominator_poles
 TALBOT_NODES = 28
 #: Instants inverted per block (bounds the memory of the node grid).
 _BLOCK = 8192
+#: A node closer than this to a subtracted pole (relative to |pole|) moves.
+CLEARANCE = 0.02
+_SIGMAS = (1.1, 1.21)
 
 _KINDS = {"impulse": 0, "step": 1, "ramp": 2}
 
 
 def _contour(n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Nodes zeta_k (theta_k > 0) and weights c_k = exp(N zeta_k) zeta'(theta_k)."""
+    """Nodes zeta_k (theta_k > 0) and the derivatives zeta'(theta_k) of the contour."""
     theta = -math.pi + (np.arange(n // 2, n) + 0.5) * 2 * math.pi / n
     a, b, c, d = 0.6122, 0.5017, 0.6407, 0.2645
     zeta = -a + b * theta / np.tan(c * theta) + 1j * d * theta
     dzeta = b / np.tan(c * theta) - b * c * theta / np.sin(c * theta) ** 2 + 1j * d
-    return zeta, np.exp(n * zeta) * dzeta
+    return zeta, dzeta
 
 
 def _powers_sum(terms: Terms, scale: np.ndarray, zeta: np.ndarray) -> np.ndarray:
@@ -88,6 +92,66 @@ def _derivative_terms(terms: Terms) -> Terms:
     return tuple((c * e, e - 1.0) for c, e in terms if e != 0.0)
 
 
+def _derivative(terms: Terms, order: int) -> Terms:
+    for _ in range(order):
+        terms = _derivative_terms(terms)
+    return terms
+
+
+def _scale(terms: Terms, s: complex) -> float:
+    return float(sum(abs(c) * abs(s) ** e for c, e in terms)) or 1.0
+
+
+def _principal_parts(num: Terms, den: Terms, k: int, p: np.ndarray, integer: bool, tf) -> tuple[list, list]:
+    """Poles to subtract and the Laurent coefficients (c_1..c_m) of F = N/(s^k D) at each.
+
+    Simple poles: c_1 = N(p) / (p^k D'(p)).  Roots that a root finder returns
+    as a tight cluster (a multiple root splits into ~eps^(1/m) in numpy.roots)
+    are merged when they are one multiple root: the centre is polished by
+    Newton on D^(m-1) and |D(centre)| <= 1e-12 sum|a_k centre^alpha_k| is
+    required; then c_j = (1/2 pi i) closed-integral F(s) (s - c)^(j-1) ds by
+    the trapezoidal rule on a circle of 64 points (geometric convergence: the
+    circle's radius is at most 0.3 of the distance to any other singularity).
+    Otherwise each root keeps its own simple residue."""
+    poles, parts = [], []
+    groups: list[list[complex]] = []
+    for z in p:
+        near = [g for g in groups if any(abs(z - x) <= 1e-3 * abs(z) for x in g)]
+        merged = [z] + [x for g in near for x in g]
+        groups = [g for g in groups if g not in near] + [merged]
+    d1 = _derivative_terms(den)
+    for group in groups:
+        m = len(group)
+        centre = complex(np.mean(group))
+        if integer and centre.real < 0 and abs(centre.imag) <= 1e-9 * abs(centre):
+            continue  # real negative poles of a rational F: what the contour is built for
+        if m > 1:
+            dm1, dm = _derivative(den, m - 1), _derivative(den, m)
+            for _ in range(20):
+                step = complex(_eval_terms(dm1, centre) / _eval_terms(dm, centre))
+                centre -= step
+                if abs(step) <= 1e-15 * abs(centre):
+                    break
+            if abs(complex(_eval_terms(den, centre))) <= 1e-12 * _scale(den, centre):
+                others = [abs(centre - x) for g in groups if g is not group for x in g]
+                radius = min(0.3 * min(others, default=math.inf), 0.05 * abs(centre))
+                if not integer and abs(np.angle(centre)) > math.pi / 2:
+                    radius = min(radius, 0.3 * abs(centre) * math.sin(math.pi - abs(np.angle(centre))))
+                theta = 2 * math.pi * np.arange(64) / 64
+                ring = radius * np.exp(1j * theta)
+                s = centre + ring
+                f = _eval_terms(num, s) / (s**k * _eval_terms(den, s))
+                poles.append(centre)
+                parts.append([complex(np.mean(f * ring**j)) for j in range(1, m + 1)])
+                continue
+        for z in group:  # simple poles (or a cluster that is not one multiple root)
+            for _ in range(3):  # polish: Newton on D
+                z = z - complex(_eval_terms(den, z) / _eval_terms(d1, z))
+            poles.append(z)
+            parts.append([complex(_eval_terms(num, z) / (z**k * _eval_terms(d1, z)))])
+    return poles, parts
+
+
 class _Inverter:
     """Everything about F(s) = H(s)/s^k that does not depend on t."""
 
@@ -107,19 +171,10 @@ class _Inverter:
         found = denominator_poles(self.den)
         p = found.values
         integer = all(float(e).is_integer() for _, e in self.den)
-        if integer:
-            # Real negative poles of a rational F are what the contour is built for.
-            p = p[~((np.abs(p.imag) <= 1e-12 * np.abs(p)) & (p.real < 0))]
         p = p[p != 0]
-        if len(p) > 1:
-            gaps = np.abs(p[:, None] - p[None, :])
-            np.fill_diagonal(gaps, np.inf)
-            if np.min(gaps) <= 1e-6 * np.max(np.abs(p)):
-                raise RunFailed(f"time response of {tf}: repeated poles off the negative real axis are not supported")
-        dden = _derivative_terms(self.den)
-        self.poles = p
-        self.residues = _eval_terms(self.num, p) / (p**k * _eval_terms(dden, p)) if len(p) else p
-        self.zeta, self.weights = _contour(TALBOT_NODES)
+        self.poles, self.parts = _principal_parts(self.num, self.den, k, p, integer, tf)
+        self.zeta, self.dzeta = _contour(TALBOT_NODES)
+        self.weights = np.exp(TALBOT_NODES * self.zeta) * self.dzeta
 
     def _initial_value(self, h: FOTF) -> float:
         if not h.num or self.growth < -1:
@@ -129,24 +184,50 @@ class _Inverter:
             return ratio
         return math.copysign(math.inf, ratio)
 
+    def _contour_sum(self, tb: np.ndarray, sigma: float) -> np.ndarray:
+        """The quadrature on the contour scaled by mu = sigma N / t, pole parts removed."""
+        n = TALBOT_NODES
+        scale = sigma * n / tb
+        f = _powers_sum(self.num, scale, self.zeta) / _powers_sum(self.den, scale, self.zeta)
+        z = np.multiply.outer(scale, self.zeta)
+        if self.k:
+            f /= z**self.k
+        for p, coeffs in zip(self.poles, self.parts):
+            for j, c in enumerate(coeffs, start=1):
+                f -= c / (z - p) ** j
+        weights = self.weights if sigma == 1.0 else np.exp(sigma * n * self.zeta) * self.dzeta
+        return (2.0 * sigma / tb) * np.imag(f @ weights)
+
+    def _clearance(self, tb: np.ndarray, sigma: float) -> np.ndarray:
+        """Smallest |node - pole| / |pole| per instant (a node next to a subtracted
+        pole loses digits to cancellation: eps |c_m| / distance^m)."""
+        z = np.multiply.outer(sigma * TALBOT_NODES / tb, self.zeta)
+        out = np.full(tb.shape, np.inf)
+        for p in self.poles:
+            out = np.minimum(out, np.min(np.abs(z - p), axis=1) / abs(p))
+        return out
+
     def __call__(self, t: np.ndarray) -> np.ndarray:
         y = np.zeros(t.shape)
         positive = t > 0
         y[t == 0] = self.y0
         tp = t[positive]
         out = np.empty(tp.shape)
-        n = TALBOT_NODES
         for start in range(0, len(tp), _BLOCK):
             tb = tp[start : start + _BLOCK]
-            scale = n / tb
-            f = _powers_sum(self.num, scale, self.zeta) / _powers_sum(self.den, scale, self.zeta)
-            if self.k:
-                f /= np.multiply.outer(scale, self.zeta) ** self.k
-            for p, r in zip(self.poles, self.residues):
-                f -= r / (np.multiply.outer(scale, self.zeta) - p)
-            out[start : start + _BLOCK] = (2.0 / tb) * np.imag(f @ self.weights)
-        if len(self.poles):
-            out += np.real(np.exp(np.multiply.outer(tp, self.poles)) @ self.residues)
+            block = self._contour_sum(tb, 1.0)
+            if self.poles:
+                near = self._clearance(tb, 1.0) < CLEARANCE
+                if np.any(near):  # move the nodes: the same contour scaled by 1.1 or 1.21
+                    tn = tb[near]
+                    best = np.argmax([self._clearance(tn, sg) for sg in _SIGMAS], axis=0)
+                    values = np.array([self._contour_sum(tn, sg) for sg in _SIGMAS])
+                    block[near] = values[best, np.arange(len(tn))]
+            out[start : start + _BLOCK] = block
+        for p, coeffs in zip(self.poles, self.parts):
+            # L^-1{c_j / (s - p)^j} = c_j t^(j-1) e^(p t) / (j-1)!
+            poly = sum(c * tp ** (j - 1) / math.factorial(j - 1) for j, c in enumerate(coeffs, start=1))
+            out += np.real(poly * np.exp(p * tp))
         y[positive] = out
         return y
 
