@@ -30,16 +30,24 @@ parts r_p/(s - p) are subtracted from F before the inversion and added back
 exactly as r_p e^(p t), r_p = N(p) / (p^k D'(p)); a multiple pole of order m
 has its m Laurent coefficients subtracted and c_j t^(j-1) e^(p t) / (j-1)!
 added (:func:`_principal_parts`).  What is left is analytic off the negative
-real axis, the case the contour is optimal for.  t = 0 is
-the initial-value theorem, y(0+) = lim s F(s), s -> +inf.
+real axis, the case the contour is optimal for.  A node that falls within 2 %
+of |p| of a subtracted pole would lose digits to cancellation; for those
+instants the contour is scaled by 1.1 or 1.21 (whichever keeps the nodes
+further away).  Poles within 0.05 rad of the cut are left to the contour,
+which encloses them.  t = 0 is the initial-value theorem,
+y(0+) = lim s F(s), s -> +inf.
 
-Measured accuracy (tests/test_timeresp.py, bench/fo_accuracy.py), uniform grid
-on [0, 5] s, dt = 1e-3, against independent mpmath references:
-step of 1/(s^a+1), a in {0.3, 0.5, 0.8, 1.2, 1.5, 1.8}: max abs error
-<= 5e-14; the paper's loop H_FO C_FO / (1 + H_FO C_FO) on [0, 1.4] s:
-<= 1e-14 (mpmath de Hoog at 25 digits).  ZOH responses are exact sums of
-delayed steps, evaluated by FFT convolution (adds ~1e-15 * sum|u| * max|step|
-of rounding).
+Measured accuracy (tests/test_timeresp.py, bench/fo_accuracy.py), against
+independent references: on the uniform grid [0, 5] s, dt = 1e-3, the step of
+1/(s^a+1), a in {0.3, 0.5, 0.8, 1.2, 1.5, 1.8}: max abs error <= 5e-14
+(Mittag-Leffler series in mpmath); the paper's loop H_FO C_FO / (1 + H_FO C_FO)
+on [0, 1.4] s: <= 1e-14 (mpmath de Hoog at 25 digits); 25 random FOPID loops
+on H_FO at 0.02, 0.3, 2 s: <= 2e-14 (mpmath Talbot, 40 digits, 300 terms); a
+loop with poles at -0.04 +- 40.5j to 6 s: agrees with the Bromwich integral by
+QUADPACK (1e-7, its own accuracy); repeated poles (1/(s+1)^3, 1/(s^2+1)^2,
+1/(s^2.4+1)^2): <= 1e-12 relative.  ZOH responses are exact sums of delayed
+steps, evaluated by FFT convolution (adds ~1e-15 * sum|u| * max|step| of
+rounding).
 """
 
 from __future__ import annotations
