@@ -92,8 +92,10 @@ def test_two_ctrl_c_still_close_the_file(tmp_path):
     path = _wait_for_file(tmp_path, proc)
     time.sleep(1.5)
     proc.send_signal(signal.SIGINT)
-    proc.send_signal(signal.SIGINT)  # whether it lands in the loop or in the orderly stop
+    time.sleep(0.002)  # not at once: two pending SIGINTs would merge into one
+    proc.send_signal(signal.SIGINT)  # in the loop, in the orderly stop or after it: the file is closed
     out, err = proc.communicate(timeout=20)
     assert proc.returncode == 130, err
+    assert out.strip() == str(path)  # the result is still reported
     rec = open_run(path)
     assert rec.status == "aborted" and "SIGINT" in rec.reason and rec.attrs["finished"]

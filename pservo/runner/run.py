@@ -155,6 +155,7 @@ def execute_plan(
             monitor = SafetyMonitor(rig.limits, dev.valve.centre_v, full.ts)
             paced = realtime or not dev.virtual_clock
             outcome = run_loop(full, dev, control, runfile, monitor, stop, paced=paced, progress=progress, finish=finish)
+            stop.done = True
         finally:
             if owned:
                 dev.close()

@@ -6,7 +6,8 @@
   as ``aborted``).
 - A second signal raises :class:`HurryStop` wherever the program is; the
   runner then skips what is left of the orderly stop but still centres the
-  valve and marks the file.
+  valve and marks the file. Once the file is closed (:attr:`StopRequest.done`)
+  further signals are only counted: closing the device centres the valve anyway.
 
 Handlers are installed only in the main thread (Python delivers signals
 there) and the previous ones are restored when the run ends.
@@ -31,6 +32,8 @@ class StopRequest:
         self.requested = False
         self.reason = ""
         self.signals = 0
+        #: the run file is closed: later signals have nothing left to cut short
+        self.done = False
 
     def request(self, reason: str) -> None:
         if not self.requested:
@@ -42,7 +45,7 @@ class StopRequest:
         name = signal.Signals(signum).name
         if self.signals == 1:
             self.request(f"interrupted by {name}" + (" (Ctrl-C)" if signum == signal.SIGINT else ""))
-        else:
+        elif not self.done:
             raise HurryStop(f"second interrupt ({name})")
 
 
