@@ -232,10 +232,11 @@ class _Inverter:
                     values = np.array([self._contour_sum(tn, sg) for sg in _SIGMAS])
                     block[near] = values[best, np.arange(len(tn))]
             out[start : start + _BLOCK] = block
-        for p, coeffs in zip(self.poles, self.parts):
-            # L^-1{c_j / (s - p)^j} = c_j t^(j-1) e^(p t) / (j-1)!
-            poly = sum(c * tp ** (j - 1) / math.factorial(j - 1) for j, c in enumerate(coeffs, start=1))
-            out += np.real(poly * np.exp(p * tp))
+        with np.errstate(over="ignore", invalid="ignore"):  # an unstable pole may overflow: inf is the answer
+            for p, coeffs in zip(self.poles, self.parts):
+                # L^-1{c_j / (s - p)^j} = c_j t^(j-1) e^(p t) / (j-1)!
+                poly = sum(c * tp ** (j - 1) / math.factorial(j - 1) for j, c in enumerate(coeffs, start=1))
+                out += np.real(poly * np.exp(p * tp))
         y[positive] = out
         return y
 
