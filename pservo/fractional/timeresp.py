@@ -41,7 +41,7 @@ Measured accuracy (tests/test_timeresp.py, bench/fo_accuracy.py), against
 independent references: on the uniform grid [0, 5] s, dt = 1e-3, the step of
 1/(s^a+1), a in {0.3, 0.5, 0.8, 1.2, 1.5, 1.8}: max abs error <= 5e-14
 (Mittag-Leffler series in mpmath); the paper's loop H_FO C_FO / (1 + H_FO C_FO)
-on [0, 1.4] s: <= 1e-14 (mpmath de Hoog at 25 digits); 25 random FOPID loops
+on [0, 1.4] s: <= 5e-14 (mpmath de Hoog at 25 digits); 25 random FOPID loops
 on H_FO at 0.02, 0.3, 2 s: <= 2e-14 (mpmath Talbot, 40 digits, 300 terms); a
 loop with poles at -0.04 +- 40.5j to 6 s: agrees with the Bromwich integral by
 QUADPACK (1e-7, its own accuracy); repeated poles (1/(s+1)^3, 1/(s^2+1)^2,
