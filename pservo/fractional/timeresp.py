@@ -283,7 +283,13 @@ def ramp_response(tf: FOTF, t) -> np.ndarray:
 
 def zoh_pulse_response(tf: FOTF, n: int, dt: float) -> np.ndarray:
     """g[m] = S(m dt) - S((m-1) dt), g[0] = S(0), S the step response, m = 0..n-1:
-    the output at t = m dt to a unit input held on [0, dt)."""
+    the output at t = m dt to a unit input held on [0, dt).
+
+    Each g[m] carries the absolute error of S (~1e-14 max|S|): for an
+    integrating plant whose S grows to 32 (the paper's H over 14 s), about
+    1e-11 relative to g.  (Integrating the impulse response over each interval
+    by Gauss-Legendre keeps g to 1e-13 relative but costs 9 times as much; the
+    loop outputs did not change measurably.)"""
     if not (isinstance(n, (int, np.integer)) and n >= 0):
         raise BadInput(f"number of samples must be a non-negative integer, not {n!r}")
     if not (math.isfinite(dt) and dt > 0):
