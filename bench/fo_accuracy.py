@@ -160,7 +160,7 @@ def main() -> None:
     hi = parse("2.325/(s*(0.000725*s^2+0.02704*s+1))")
     _, ref = control.forced_response(control.c2d(hi.to_control(), 1e-3, "zoh"), t14, u)
     y, dt_s = timed(lambda: zoh_response(hi, u, 1e-3))
-    table.add_row("ZOH random input on H, 14 s at 1 ms", "pservo zoh_response", f"{np.max(np.abs(y - ref)):.1e}", f"{dt_s:.3f}")
+    table.add_row("ZOH random input on H, 14 s at 1 ms", "pservo zoh_response vs control c2d+lsim", f"{np.max(np.abs(y - ref)):.1e}", f"{dt_s:.3f}")
     _, dt_s = timed(lambda: zoh_response(h, u, 1e-3))
     table.add_row("ZOH random input on H_FO, 14 s at 1 ms", "pservo zoh_response", "(speed)", f"{dt_s:.3f}")
 

@@ -156,3 +156,18 @@ def test_help():
     for cmd in ("response", "bode"):
         result = run(cmd, "--help")
         assert result.exit_code == 0 and "--format" in result.stdout
+
+
+def test_files_as_specs():
+    from pservo.paths import calibration
+
+    model, controller = str(calibration("laski/H_fo.toml")), str(calibration("laski/fopid.toml"))
+    by_file = run("response", model, "--controller", controller, "--t-end", "0.2", "--dt", "0.01", "--format", "json")
+    by_name = run("response", "H_fo", "--controller", "7.609+29.365*s^-0.011+0.799*s^1.134", "--t-end", "0.2",
+                  "--dt", "0.01", "--format", "json")
+    assert by_file.exit_code == 0, by_file.output
+    np.testing.assert_allclose(json.loads(by_file.stdout)["y"], json.loads(by_name.stdout)["y"], atol=1e-13)
+    bode_file = run("bode", controller, "--points", "4", "--format", "json")
+    assert json.loads(bode_file.stdout)["system"].startswith("0.799*s^1.134")
+    refused = run("bode", model, "--ts", "1e-3")
+    assert refused.exit_code == 2 and "controllers" in refused.stderr
