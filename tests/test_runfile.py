@@ -131,3 +131,12 @@ def test_unknown_kind_and_bad_block(tmp_path):
         run.append(np.zeros((3, 4)))
     run.close("failed", "test")
     assert open_run(run.path).reason == "test"
+
+
+def test_a_run_still_being_written_is_reported_as_such(tmp_path):
+    run = RunFile.create(tmp_path, "track", **DESCR)
+    probe = f"from pservo.store.runfile import open_run; open_run({str(run.path)!r})"
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True)
+    run.close("complete")
+    assert out.returncode != 0 and "still going" in out.stderr
+    assert open_run(run.path).status == "complete"

@@ -403,6 +403,9 @@ def open_run(path: Path) -> RunRecord:
     try:
         h5 = h5py.File(path, "r")
     except OSError as exc:
+        if "unable to lock file" in str(exc):  # HDF5 file locking: the writer is still running
+            raise BadInput(f"{path} is being written by a run that is still going (the file is locked); "
+                           "read it when the run has ended") from None
         raise BadInput(f"{path} is not a readable HDF5 run file ({exc})") from None
     with h5:
         schema = _decode(h5.attrs.get("schema", ""))
