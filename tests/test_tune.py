@@ -42,6 +42,18 @@ def test_loop_simulator_matches_the_real_time_controller_on_the_model_device(pla
         assert np.max(np.abs(fast.u)) == pytest.approx(5.0)
 
 
+def test_anti_windup_matches_the_real_time_controller_under_tight_saturation():
+    # +-0.3 V: the FOPID's fractional integral is clamped (held) for long stretches
+    from pservo.controllers import controller_from_params, resolve_controller_params
+
+    params = resolve_controller_params("fopid", TS).replace(u_min=-0.3, u_max=0.3)
+    r = track_references(TS, refs=("step",))["step"]
+    fast = Loop(H, TS).simulate(params, r)
+    slow = _by_hand(H, controller_from_params(params), r)
+    assert np.mean(np.abs(fast.u) == 0.3) > 0.2  # saturated a good part of the time
+    assert np.max(np.abs(fast.y - slow)) < 1e-10
+
+
 def test_fractional_plant_tail_fit_is_accurate():
     p = discretise_plant(H_FO, TS)
     assert plant_error(H_FO, TS, p, 20000) < 1e-5  # m per V of held step, over 20 s

@@ -25,9 +25,9 @@ Controller: the real-time controller's own discrete operators
 in its parameters), realised here as state spaces: the loop is the
 controller's linear part exactly; saturation to the controller's output
 limits (intersected with the loop's valve range) and anti-windup by
-conditional integration (the integral states are held while the command is
-beyond a limit and the error drives it further), as the real-time controller
-does (pservo.controllers.sumofpowers; Astrom and Hagglund, *Advanced PID
+conditional integration (while the command with the integrals advanced is
+beyond a limit and the error drives it further, the integral terms keep
+their last output and states), as the real-time controller does (pservo.controllers.sumofpowers; Astrom and Hagglund, *Advanced PID
 Control*, ISA 2006, sec. 3.5). Derivative on the error (the paper's) or on
 the measurement.
 
@@ -256,6 +256,7 @@ def _run_loop(ap, bp, cp, near, decay, weight, ai, bi, ci, di, ad, bd, cd, dd, k
     tmp_p = np.zeros(npl)
     tmp_i = np.zeros(ni)
     tmp_d = np.zeros(nd)
+    yi_held = 0.0
     sq = 0.0
     for n in range(r.shape[0]):
         y = 0.0
@@ -280,12 +281,17 @@ def _run_loop(ap, bp, cp, near, decay, weight, ai, bi, ci, di, ad, bd, cd, dd, k
             for j in range(nd):
                 yd += cd[j] * xd[j]
             v = kp * e + yi + yd
+            hold = (v > u_max and e > 0.0) or (v < u_min and e < 0.0)
+            if hold:  # clamping: the integral terms keep their last output and states
+                v = kp * e + yd + yi_held
+            else:
+                yi_held = yi
             u = v
             if u > u_max:
                 u = u_max
             elif u < u_min:
                 u = u_min
-            if not ((v > u_max and e > 0.0) or (v < u_min and e < 0.0)):
+            if not hold:
                 for j in range(ni):
                     acc = bi[j] * e
                     for m in range(ni):
