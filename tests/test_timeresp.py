@@ -275,3 +275,13 @@ def test_repeated_fractional_poles_against_mpmath():
     with mp.workdps(30):
         ref = [float(mp.invertlaplace(lambda s: 1 / (s * (s ** mp.mpf("2.4") + 1) ** 2), x, method="dehoog")) for x in t]
     np.testing.assert_allclose(step_response(parse("1/(s^2.4+1)^2"), t), ref, rtol=1e-11, atol=1e-13)
+
+
+@pytest.mark.parametrize("lam", [1e-30, 1e-3, 1.0, 30.0])
+def test_poles_near_the_origin_are_left_to_the_contour(lam):
+    # 1/(s^1.5 + lam): pole at |s| = lam^(2/3) with a residue ~1/lam; step response
+    # t^1.5 E_{1.5,2.5}(-lam t^1.5). Subtracting a tiny pole's huge residue would cancel.
+    t = np.linspace(0.0, 5.0, 26)
+    ref = ml_series(1.5, 2.5, lambda x: -lam * x**1.5, t, lambda x: x**1.5)
+    y = step_response(parse(f"1/(s^1.5+{lam!r})"), t)
+    np.testing.assert_allclose(y, ref, rtol=1e-11, atol=1e-13)

@@ -33,7 +33,9 @@ added (:func:`_principal_parts`).  What is left is analytic off the negative
 real axis, the case the contour is optimal for.  A node that falls within 2 %
 of |p| of a subtracted pole would lose digits to cancellation; for those
 instants the contour is scaled by 1.1 or 1.21 (whichever keeps the nodes
-further away).  Poles within 0.05 rad of the cut are left to the contour,
+further away).  Poles within 0.05 rad of the cut, and poles so small that
+|p| t < 0.05 N for every requested t (deep inside the contour, whose
+residues grow like 1/|p| and would only cancel), are left to the contour,
 which encloses them.  t = 0 is the initial-value theorem,
 y(0+) = lim s F(s), s -> +inf.
 
@@ -68,6 +70,8 @@ _BLOCK = 8192
 #: A node closer than this to a subtracted pole (relative to |pole|) moves.
 CLEARANCE = 0.02
 _SIGMAS = (1.1, 1.21)
+#: Poles with |p| t_max below this times N are left to the contour.
+DEEP_INSIDE = 0.05
 
 _KINDS = {"impulse": 0, "step": 1, "ramp": 2}
 
@@ -200,7 +204,7 @@ class _Inverter:
         z = np.multiply.outer(scale, self.zeta)
         if self.k:
             f /= z**self.k
-        for p, coeffs in zip(self.poles, self.parts):
+        for p, coeffs in self._active:
             for j, c in enumerate(coeffs, start=1):
                 f -= c / (z - p) ** j
         weights = self.weights if sigma == 1.0 else np.exp(sigma * n * self.zeta) * self.dzeta
@@ -211,7 +215,7 @@ class _Inverter:
         pole loses digits to cancellation: eps |c_m| / distance^m)."""
         z = np.multiply.outer(sigma * TALBOT_NODES / tb, self.zeta)
         out = np.full(tb.shape, np.inf)
-        for p in self.poles:
+        for p, _ in self._active:
             out = np.minimum(out, np.min(np.abs(z - p), axis=1) / abs(p))
         return out
 
@@ -221,10 +225,15 @@ class _Inverter:
         y[t == 0] = self.y0
         tp = t[positive]
         out = np.empty(tp.shape)
+        # A pole with |p| t < 0.05 N for every t lies deep inside the contour
+        # (which crosses the real axis at 0.171 N/t): the contour accounts for
+        # it, and subtracting its (huge, for |p| -> 0) residue would only cancel.
+        t_max = float(tp.max()) if len(tp) else 0.0
+        self._active = [(p, c) for p, c in zip(self.poles, self.parts) if abs(p) * t_max >= DEEP_INSIDE * TALBOT_NODES]
         for start in range(0, len(tp), _BLOCK):
             tb = tp[start : start + _BLOCK]
             block = self._contour_sum(tb, 1.0)
-            if self.poles:
+            if self._active:
                 near = self._clearance(tb, 1.0) < CLEARANCE
                 if np.any(near):  # move the nodes: the same contour scaled by 1.1 or 1.21
                     tn = tb[near]
@@ -233,7 +242,7 @@ class _Inverter:
                     block[near] = values[best, np.arange(len(tn))]
             out[start : start + _BLOCK] = block
         with np.errstate(over="ignore", invalid="ignore"):  # an unstable pole may overflow: inf is the answer
-            for p, coeffs in zip(self.poles, self.parts):
+            for p, coeffs in self._active:
                 # L^-1{c_j / (s - p)^j} = c_j t^(j-1) e^(p t) / (j-1)!
                 poly = sum(c * tp ** (j - 1) / math.factorial(j - 1) for j, c in enumerate(coeffs, start=1))
                 out += np.real(poly * np.exp(p * tp))
