@@ -125,3 +125,12 @@ def test_empty_or_not_text(bad):
 
 def test_fotf_parse_classmethod_is_the_parser():
     assert FOTF.parse(PAPER["H_fo"]) == parse(PAPER["H_fo"])
+
+
+def test_nesting_and_sign_runs_do_not_exhaust_the_stack():
+    assert parse("(" * 100 + "s" + ")" * 100) == parse("s")
+    with pytest.raises(ExpressionError, match="nested deeper than 100"):
+        parse("(" * 101 + "s" + ")" * 101)
+    assert parse("-" * 5001 + "s") == parse("-s")
+    assert parse("-+-s^2") == parse("s^2")
+    assert parse("2*-s") == parse("-2*s")

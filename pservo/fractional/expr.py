@@ -24,6 +24,8 @@ from pservo.errors import BadInput
 from pservo.fractional.fotf import FOTF
 
 _NUMBER = re.compile(r"(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?")
+#: Deepest nesting of parentheses (the parser recurses once per level).
+MAX_DEPTH = 100
 _NAME = re.compile(r"[^\W\d]\w*")
 
 
@@ -35,6 +37,7 @@ class _Parser:
     def __init__(self, text: str):
         self.text = text
         self.pos = 0
+        self.depth = 0
 
     # lexing helpers -------------------------------------------------------
     def _skip(self) -> None:
@@ -102,11 +105,13 @@ class _Parser:
 
     def _unary(self) -> FOTF:
         char = self._peek()
-        if char in ("+", "-"):
+        negative = False
+        while char in ("+", "-"):  # a run of signs, without recursion
+            negative ^= char == "-"
             self.pos += 1
-            operand = self._unary()
-            return -operand if char == "-" else operand
-        return self._power()
+            char = self._peek()
+        operand = self._power()
+        return -operand if negative else operand
 
     def _power(self) -> FOTF:
         base = self._atom()
@@ -149,9 +154,13 @@ class _Parser:
             self.pos += 1
             return FOTF.s_power(1.0)
         if char == "(":
+            if self.depth >= MAX_DEPTH:
+                raise self._error(f"parentheses nested deeper than {MAX_DEPTH}")
             self.pos += 1
+            self.depth += 1
             value = self._expr()
             self._expect(")")
+            self.depth -= 1
             return value
         if char and (char.isdigit() or char == "."):
             return FOTF.constant(self._number())
