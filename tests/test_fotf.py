@@ -156,3 +156,13 @@ def test_from_control_round_trip():
 def test_to_control_rejects_fractional_orders():
     with pytest.raises(ValueError, match="non-integer"):
         parse(H_FO).to_control()
+
+
+def test_guards():
+    with pytest.raises(TypeError):
+        parse("s").feedback("1")
+    with pytest.raises(ValueError):
+        parse("s").feedback(1.0, sign=2)
+    with pytest.raises(ValueError, match="at most 100"):
+        parse("s+1") ** 101
+    assert (parse("s+1") ** 3).num == ((1.0, 3.0), (3.0, 2.0), (3.0, 1.0), (1.0, 0.0))

@@ -25,6 +25,8 @@ Terms = tuple[tuple[float, float], ...]
 
 #: Exponents closer than this are the same power of s (float noise of sums).
 EXPONENT_TOL = 1e-12
+#: Highest integer power of a sum of terms (the expansion grows like its square).
+MAX_INTEGER_POWER = 100
 
 
 def _normalise(terms: Iterable[tuple[float, float]]) -> Terms:
@@ -246,6 +248,8 @@ class FOTF:
         if not float(n).is_integer():
             raise ValueError("only a single term k*s^a may be raised to a non-integer power")
         n = int(n)
+        if abs(n) > MAX_INTEGER_POWER:
+            raise ValueError(f"a sum of terms raised to the power {n}: at most {MAX_INTEGER_POWER}")
         result = FOTF.constant(1.0)
         for _ in range(abs(n)):
             result = result * self
@@ -254,6 +258,10 @@ class FOTF:
     def feedback(self, other=1.0, sign: int = -1) -> "FOTF":
         """Closed loop self / (1 - sign * self * other); unity negative feedback by default."""
         h = self._lift(other)
+        if h is NotImplemented:
+            raise TypeError(f"feedback needs an FOTF or a number, not {type(other).__name__}")
+        if sign not in (-1, 1):
+            raise ValueError(f"feedback sign must be -1 or +1, not {sign!r}")
         num = _multiply(self.num, h.den)
         loop = _multiply(self.num, h.num)
         den = _add(_multiply(self.den, h.den), tuple((-sign * c, e) for c, e in loop))
