@@ -35,6 +35,8 @@ PAPER_TABLE1 = {
     "ramp": (0.00119, 0.00005, 0.00119, 0.000045),
     "multistep": (0.01309, 0.01286, 0.01298, 0.01275),
 }
+#: The paper's Table 1, experiment on the rig: ref -> (PID, FOPID); None: not given.
+PAPER_RIG = {"sine": (0.00142, 0.00029), "ramp": (0.00007, 0.00005), "multistep": (None, 0.00766)}
 REFS = ("sine", "step", "ramp", "multistep")
 #: The simulation study's valve saturation (V either side of centre), applied as
 #: the controllers' output limits (with their anti-windup): the value found
@@ -227,13 +229,7 @@ def _summary(result: DemoResult, fast: bool) -> str:
         for c, t in result.tunes.items():
             lines.append(f"| {c} | `{t.gains.expression()}` | {t.cost_before:.3g} | {t.cost_after:.3g} |")
         lines.append("")
-    lines += ["## Simulated rig: ISE (m^2 s) of the tuned controllers", "",
-              "| reference | PID | FOPID | winner |", "| --- | --- | --- | --- |"]
-    for ref in REFS:
-        p, f = result.rig_ise.get((ref, "pid")), result.rig_ise.get((ref, "fopid"))
-        win = "-" if p is None or f is None else ("FOPID" if f < p else "PID")
-        lines.append(f"| {ref} | {_g(p)} | {_g(f)} | {win} |")
-    lines += ["", "## Simulation study beside the paper's Table 1", "",
+    lines += ["## Simulation study beside the paper's Table 1", "",
               f"The paper's PID and FOPID on model:H and model:H_fo, valve +-{STUDY_VALVE_V} V; "
               "references of the track protocol" + "".join(f", {k} {v}" for k, v in STUDY_OVERRIDES.items()) + ".", "",
               "| reference | H+PID | H+FOPID | H_FO+PID | H_FO+FOPID | PID/FOPID (H, H_FO) | paper: H+PID | H+FOPID | H_FO+PID | H_FO+FOPID | paper ratios |",
@@ -245,6 +241,13 @@ def _summary(result: DemoResult, fast: bool) -> str:
         lines.append(f"| {ref} | " + " | ".join(_g(x) for x in v)
                      + f" | {_g(ratio[0])}, {_g(ratio[1])} | " + " | ".join(_g(x) for x in paper)
                      + f" | {paper[0] / paper[1]:.3g}, {paper[2] / paper[3]:.3g} |")
+    lines += ["", "## Simulated rig: ISE (m^2 s) of the tuned controllers, and which won", "",
+              "| reference | PID | FOPID | winner | paper's rig: PID | FOPID |", "| --- | --- | --- | --- | --- | --- |"]
+    for ref in REFS:
+        p, f = result.rig_ise.get((ref, "pid")), result.rig_ise.get((ref, "fopid"))
+        win = "-" if p is None or f is None else ("FOPID" if f < p else "PID")
+        paper = PAPER_RIG.get(ref, (None, None))
+        lines.append(f"| {ref} | {_g(p)} | {_g(f)} | {win} | {_g(paper[0])} | {_g(paper[1])} |")
     if result.failed:
         lines += ["", "## Not completed", ""] + [f"- {s}: {m}" for s, m in result.failed]
     lines += ["", f"{len(result.runs)} runs in {result.out_dir / 'runs'}, figures in {result.out_dir / 'figures'}; "
