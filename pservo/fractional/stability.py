@@ -42,11 +42,13 @@ from fractions import Fraction
 
 import numpy as np
 
-from pservo.errors import RunFailed
+from pservo.errors import BadInput, RunFailed
 from pservo.fractional.fotf import FOTF, Terms
 
 #: Largest commensurate degree handed to a polynomial root finder.
 MAX_COMMENSURATE_DEGREE = 200
+#: Highest denominator order (spread of exponents) whose poles are located.
+MAX_ORDER = 200
 
 
 def _shifted(terms: Terms) -> tuple[np.ndarray, np.ndarray, float]:
@@ -202,9 +204,9 @@ def _fo_zeros(terms: Terms) -> np.ndarray:
     boxes = _boxes(a, alpha, *_log_range(terms), phi, expected)
     for density in (4, 12, 36):
         seeds = []
-        for lo, hi, _ in boxes:
+        for lo, hi, n_box in boxes:
             uu, vv = np.meshgrid(
-                np.linspace(lo, hi, max(6, int((hi - lo) * density))), np.linspace(-phi, phi, max(12, 3 * density))
+                np.linspace(lo, hi, max(6, int((hi - lo) * density))), np.linspace(-phi, phi, max(12, 3 * density, 2 * n_box * density))
             )
             seeds.append((uu + 1j * vv).ravel())
         w = _newton_w(a, alpha, np.concatenate(seeds))
@@ -257,6 +259,8 @@ class Poles:
 def denominator_poles(den: Terms) -> Poles:
     """Zeros of D(s) = sum a_k s^alpha_k on the principal sheet (module docstring)."""
     a, alpha, low = _shifted(den)
+    if alpha.max() > MAX_ORDER:
+        raise BadInput(f"denominator order {alpha.max():g} is above {MAX_ORDER}: too high to locate its poles")
     if np.all(np.abs(alpha - np.round(alpha)) < 1e-12):
         coeffs = np.zeros(int(round(alpha.max())) + 1)
         for c, e in zip(a, alpha):
@@ -302,7 +306,12 @@ def is_stable(tf: FOTF) -> bool:
     if not np.all(np.abs(alpha - np.round(alpha)) < 1e-12):
         if np.any(np.abs(np.abs(np.angle(p.values)) - math.pi / 2) < 1e-9):
             return False
-        counted = count_zeros(den, math.pi / 2)
+        try:
+            counted = count_zeros(den, math.pi / 2)
+        except RunFailed:
+            if np.any(np.abs(np.abs(np.angle(p.values)) - math.pi / 2) < 1e-3):
+                return False  # a pole (all but) on the imaginary axis: marginal at best
+            raise
         if counted != in_rhp:
             raise RunFailed(f"stability: {in_rhp} poles located in Re s >= 0 but {counted} counted")
     return bool(in_rhp == 0)
@@ -331,8 +340,6 @@ def matignon(tf: FOTF) -> bool:
     every root has |arg lambda| > q pi / 2 and P(0) != 0.  Raises
     :class:`~pservo.errors.BadInput` if the orders are not commensurate with a
     degree <= ``MAX_COMMENSURATE_DEGREE``."""
-    from pservo.errors import BadInput
-
     den = characteristic_terms(tf)
     a, alpha, _ = _shifted(den)
     q = commensurate_order(alpha)
