@@ -295,7 +295,9 @@ def is_stable(tf: FOTF) -> bool:
 
     Poles are located (:func:`poles`) and the verdict is cross-checked with the
     argument-principle count of the right half-plane; a pole on the imaginary
-    axis counts as unstable."""
+    axis counts as unstable, and so does one within 1e-3 rad of it when the
+    count cannot resolve which side it is on (e.g. 1/(s^1.9999999+1), whose
+    damping is 1e-7: marginal in practice)."""
     den = characteristic_terms(tf)
     _, alpha, _ = _shifted(den)
     p = denominator_poles(den)
