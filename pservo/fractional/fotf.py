@@ -313,7 +313,9 @@ class FOTF:
         num = self._terms_text(self.num)
         if self.den == ((1.0, 0.0),):
             return num
-        return f"({num})/({self._terms_text(self.den)})"
+        if len(self.num) > 1:  # a single term k*s^a needs no parentheses: * and / associate left
+            num = f"({num})"
+        return f"{num}/({self._terms_text(self.den)})"
 
     def __repr__(self) -> str:
         return f"FOTF({str(self)!r})"
