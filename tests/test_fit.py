@@ -155,3 +155,37 @@ def test_cli_fit_writes_a_model_file_only_on_success(fo_dft_run, tmp_path):
     assert res.exit_code == 2
     assert res.output.count("\n") == 1 and "identify-step" in res.output
     assert not bad.exists()
+
+
+def test_too_few_periods_is_bad_input_and_leaves_no_model_file(fo_dft_run, tmp_path):
+    import json
+    import shutil
+
+    import h5py
+
+    from pservo.analysis.fit import fit_run_file
+
+    copy = tmp_path / "short.h5"
+    shutil.copy(fo_dft_run, copy)
+    with h5py.File(copy, "a") as f:
+        dft = json.loads(f.attrs["dft"])
+        i0 = dft["record_samples"][0]
+        dft["record_samples"] = [i0, i0 + dft["samples_per_period"]]  # one period only
+        f.attrs["dft"] = json.dumps(dft)
+    out = tmp_path / "m.toml"
+    with pytest.raises(BadInput, match="too few whole periods"):
+        fit_run_file(copy, "fo", out)
+    assert not out.exists() and not list(tmp_path.glob("*.tmp"))
+
+
+def test_an_unstable_fitted_model_is_refused():
+    from pservo.analysis.fit import FitResult, check_stable
+
+    def result(method, **p):
+        return FitResult(method, "1/s", p, {}, 0.0, 0.0, 1)
+
+    with pytest.raises(RunFailed, match="unstable"):
+        check_stable(result("int", K=2.0, T1=1e-3, T2=-0.03))
+    with pytest.raises(RunFailed, match="right half plane"):
+        check_stable(result("fo", K=2.0, T1=1e-3, q1=2.0, T2=-0.03, q2=1.0))
+    check_stable(result("fo", K=2.317, T1=0.00208, q1=1.717, T2=0.02287, q2=0.978))  # the paper's H_FO

@@ -72,9 +72,6 @@ class Gains:
     lam: float = 1.0
     mu: float = 1.0
 
-    def as_tuple(self) -> tuple[float, float, float, float, float]:
-        return (self.kp, self.ki, self.kd, self.lam, self.mu)
-
     def params(self, ts: float, u_min: float, u_max: float, implementation=None):
         """As controller parameters (pservo.controllers.ControllerParams): type pid
         when lam = mu = 1 and no implementation says otherwise, else fopid."""
@@ -102,12 +99,6 @@ class DiscreteSS:
     @property
     def order(self) -> int:
         return self.a.shape[0]
-
-    def freqresp(self, w, ts: float) -> np.ndarray:
-        """C (zI - A)^-1 B + D at z = e^{j w ts}, w in rad/s (by linear solves)."""
-        w = np.atleast_1d(np.asarray(w, dtype=float))
-        eye = np.eye(self.order)
-        return np.array([self.c @ np.linalg.solve(np.exp(1j * wk * ts) * eye - self.a, self.b) + self.d for wk in w])
 
 
 def _zoh(a, b, c, d, ts) -> DiscreteSS:

@@ -202,10 +202,3 @@ def to_csv(rows: list[dict]) -> str:
     for r in rows:
         writer.writerow(["" if r.get(k) is None else r.get(k) for k in ROW_KEYS])
     return buf.getvalue()
-
-
-def to_markdown(table: Table) -> str:
-    lines = [f"**{table.title}**", "", "| " + " | ".join(table.columns) + " |",
-             "| " + " | ".join("---" for _ in table.columns) + " |"]
-    lines += ["| " + " | ".join(row) + " |" for row in table.rows]
-    return "\n".join(lines)
