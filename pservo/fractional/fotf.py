@@ -160,7 +160,8 @@ class FOTF:
     def __call__(self, s):
         """H(s) at complex s (array or scalar), principal branch of s^a."""
         s_arr = np.asarray(s, dtype=complex)
-        value = _evaluate(self.num, s_arr) / _evaluate(self.den, s_arr)
+        with np.errstate(divide="ignore", invalid="ignore"):  # at a pole: inf (or nan for 0/0)
+            value = _evaluate(self.num, s_arr) / _evaluate(self.den, s_arr)
         return value if s_arr.ndim else complex(value)
 
     def freqresp(self, w) -> np.ndarray:
