@@ -131,3 +131,9 @@ def test_random_pid_loops_agree_with_python_control():
             c = parse(f"{kp} + {ki}/s + {kd}*s")
             ref = control.poles(control.feedback(p.to_control() * c.to_control()))
             assert is_stable((p * c).feedback()) == bool(np.all(ref.real < 0))
+
+
+def test_common_power_of_s_cancels():
+    assert is_stable(parse("s/(s*(s+1))"))  # = 1/(s+1)
+    assert is_stable(parse("s^0.5/(s^1.5+s^0.5)"))  # = 1/(s+1)
+    assert not is_stable(parse("1/(s^0.5*(s+1))"))

@@ -276,12 +276,18 @@ def poles(tf: FOTF) -> np.ndarray:
     sheet, common factors with the numerator not cancelled. A pole or branch
     point at s = 0 (a denominator without a constant term) is not listed; see
     :func:`is_stable`."""
-    return denominator_poles(tf.without_negative_powers().den).values
+    return denominator_poles(characteristic_terms(tf)).values
 
 
 def characteristic_terms(tf: FOTF) -> Terms:
-    """Denominator of ``tf`` with every exponent >= 0."""
-    return tf.without_negative_powers().den
+    """Denominator of ``tf`` with every exponent >= 0 and a power of s common to
+    numerator and denominator cancelled (s/(s(s+1)) is 1/(s+1))."""
+    h = tf.without_negative_powers()
+    if h.num:
+        common = min(min(e for _, e in h.num), min(e for _, e in h.den))
+        if common > 0:
+            return tuple((c, e - common) for c, e in h.den)
+    return h.den
 
 
 def unstable_pole_count(tf: FOTF) -> int:
@@ -301,8 +307,7 @@ def is_stable(tf: FOTF) -> bool:
     den = characteristic_terms(tf)
     _, alpha, _ = _shifted(den)
     p = denominator_poles(den)
-    constant_term = any(abs(e) < 1e-12 for _, e in den)
-    if not constant_term:
+    if p.origin_order > 1e-12:  # no constant term: a pole or branch point at s = 0
         return False
     in_rhp = np.sum(np.abs(np.angle(p.values)) <= math.pi / 2 + 1e-12)
     if not np.all(np.abs(alpha - np.round(alpha)) < 1e-12):

@@ -114,7 +114,7 @@ def _scale(terms: Terms, s: complex) -> float:
     return float(sum(abs(c) * abs(s) ** e for c, e in terms)) or 1.0
 
 
-def _principal_parts(num: Terms, den: Terms, k: int, p: np.ndarray, integer: bool, tf) -> tuple[list, list]:
+def _principal_parts(num: Terms, den: Terms, k: int, p: np.ndarray, integer: bool) -> tuple[list, list]:
     """Poles to subtract and the Laurent coefficients (c_1..c_m) of F = N/(s^k D) at each.
 
     Simple poles: c_1 = N(p) / (p^k D'(p)).  Roots that a root finder returns
@@ -184,7 +184,7 @@ class _Inverter:
         p = found.values
         integer = all(float(e).is_integer() for _, e in self.den)
         p = p[p != 0]
-        self.poles, self.parts = _principal_parts(self.num, self.den, k, p, integer, tf)
+        self.poles, self.parts = _principal_parts(self.num, self.den, k, p, integer)
         self.zeta, self.dzeta = _contour(TALBOT_NODES)
         self.weights = np.exp(TALBOT_NODES * self.zeta) * self.dzeta
 
