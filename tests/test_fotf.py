@@ -166,3 +166,10 @@ def test_guards():
     with pytest.raises(ValueError, match="at most 100"):
         parse("s+1") ** 101
     assert (parse("s+1") ** 3).num == ((1.0, 3.0), (3.0, 2.0), (3.0, 1.0), (1.0, 0.0))
+
+
+def test_from_control_rejects_discrete_and_mimo():
+    with pytest.raises(ValueError, match="discrete"):
+        FOTF.from_control(control.tf([1.0], [1.0, -0.5], 0.01))
+    with pytest.raises(ValueError, match="single-input"):
+        FOTF.from_control(control.tf([[[1.0], [2.0]]], [[[1.0, 1.0], [1.0, 2.0]]]))

@@ -101,7 +101,11 @@ class FOTF:
 
     @classmethod
     def from_control(cls, tf) -> "FOTF":
-        """From a SISO ``control.TransferFunction`` (integer orders)."""
+        """From a SISO continuous-time ``control.TransferFunction`` (integer orders)."""
+        if getattr(tf, "ninputs", 1) != 1 or getattr(tf, "noutputs", 1) != 1:
+            raise ValueError("only single-input single-output systems convert to an FOTF")
+        if getattr(tf, "dt", 0) not in (0, None):
+            raise ValueError(f"a discrete-time system (dt = {tf.dt}) is not a transfer function in s")
         num = np.atleast_1d(np.squeeze(tf.num[0][0])).astype(float)
         den = np.atleast_1d(np.squeeze(tf.den[0][0])).astype(float)
         return cls(
