@@ -173,3 +173,9 @@ def test_from_control_rejects_discrete_and_mimo():
         FOTF.from_control(control.tf([1.0], [1.0, -0.5], 0.01))
     with pytest.raises(ValueError, match="single-input"):
         FOTF.from_control(control.tf([[[1.0], [2.0]]], [[[1.0, 1.0], [1.0, 2.0]]]))
+
+
+def test_exponents_that_sum_to_an_integer_are_integers():
+    h = parse("s^1.717*s^0.283")
+    assert h.num == ((1.0, 2.0),) and h.is_integer_order
+    assert parse("1/(s^0.5*s^0.5+1)").to_control().den[0][0].tolist() == [1.0, 1.0]

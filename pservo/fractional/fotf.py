@@ -34,6 +34,8 @@ def _normalise(terms: Iterable[tuple[float, float]]) -> Terms:
     for coef, expo in sorted(((float(c), float(e)) for c, e in terms), key=lambda t: -t[1]):
         if not (math.isfinite(coef) and math.isfinite(expo)):
             raise BadInput(f"non-finite term {coef}*s^{expo}")
+        if abs(expo - round(expo)) <= EXPONENT_TOL:
+            expo = float(round(expo))  # s^1.717 * s^0.283 is s^2, an integer order
         if merged and abs(merged[-1][1] - expo) <= EXPONENT_TOL:
             merged[-1][0] += coef
         else:
