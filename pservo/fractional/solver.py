@@ -44,7 +44,8 @@ ZOH -> P -> y, with the plant exact (:class:`ZOHStepper`) and the controller
 discretised by :class:`FOStepper`.  Unsaturated, it converges to the continuous
 loop P C / (1 + P C) at first order in h (the hold acts as a half-sample delay):
 for the paper's H_FO with C_FO, max abs error on the unit step over [0, 1.4] s
-is 2.1e-2 at h = 1e-3 and 2.0e-3 at h = 1e-4 with BDF2 (measured in tests).
+is 2.1e-2 at h = 1e-3 and 2.0e-3 at h = 1e-4 with BDF2 (measured; the tests
+check the first order between 2 and 1 ms).
 Cost: the memories grow, O(n^2) in all; 14 000 samples (14 s at 1 ms) of that
 loop take 0.5 s here.
 """
