@@ -137,3 +137,10 @@ def test_common_power_of_s_cancels():
     assert is_stable(parse("s/(s*(s+1))"))  # = 1/(s+1)
     assert is_stable(parse("s^0.5/(s^1.5+s^0.5)"))  # = 1/(s+1)
     assert not is_stable(parse("1/(s^0.5*(s+1))"))
+
+
+def test_matignon_on_integer_loops_is_the_half_plane_test():
+    assert not matignon(closed(G, PID))
+    assert matignon(closed(H, PID))
+    # commensurate FO loop: 1/(s^1.5+1) under a PI^0.5 (exponents multiples of 0.5)
+    assert matignon(parse("1/(s^1.5+1)").feedback(parse("2+s^-0.5"))) == is_stable(parse("1/(s^1.5+1)").feedback(parse("2+s^-0.5")))
