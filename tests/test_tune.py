@@ -117,3 +117,28 @@ def test_cli_tune_writes_controller_and_map(tmp_path):
     bad = tmp_path / "g.toml"
     res = CliRunner().invoke(cli, ["tune", "G", "--controller", "pid", "-o", str(bad)])
     assert res.exit_code == 2 and "closed-loop model" in res.output and not bad.exists()
+
+
+def test_controller_frequency_response_is_the_real_time_controllers():
+    # Independent: feed the real-time FOPID an impulse of error, take the DFT of
+    # its command (linear: no saturation at this size) and compare at DFT bins.
+    from pservo.analysis.tune import controller_freqresp
+    from pservo.controllers import controller_from_params, resolve_controller_params
+
+    params = resolve_controller_params("fopid", TS).replace(u_min=-1e9, u_max=1e9)
+    ctl = controller_from_params(params)
+    ctl.reset()
+    n = 1 << 16
+    u = np.array([ctl.update(1e-3 if k == 0 else 0.0, 0.0) for k in range(n)]) / 1e-3
+    bins = np.array([20, 200, 2000, 10000])
+    w = 2 * np.pi * bins / (n * TS)
+    measured = np.fft.fft(u)[bins]
+    assert np.max(np.abs(measured / controller_freqresp(params, w) - 1)) < 1e-3
+
+
+def test_tuned_loop_respects_the_sensitivity_bound():
+    refs = {k: v[:2000] for k, v in track_references(TS).items()}
+    res = tune(H, "pid", refs, TS, ms_max=1.6)
+    assert res.ms_after <= 1.6 * 1.01
+    free = tune(H, "pid", refs, TS, ms_max=float("inf"))
+    assert free.ms_after > res.ms_after  # ISE alone goes for more aggressive gains

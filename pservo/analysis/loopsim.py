@@ -166,7 +166,7 @@ def _plant_response(plant: SampledPlant, u: np.ndarray) -> np.ndarray:
     uu = np.empty_like(u)
     p = plant
     _run_loop(p.ss.a, p.ss.b, p.ss.c, p.near, p.decay, p.weight, _EMPTY.a, _EMPTY.b, _EMPTY.c, 0.0,
-              _EMPTY.a, _EMPTY.b, _EMPTY.c, 0.0, 0.0, False, np.zeros_like(u), -np.inf, np.inf, y, uu, u)
+              _EMPTY.a, _EMPTY.b, _EMPTY.c, 0.0, 0.0, False, np.zeros_like(u), -np.inf, np.inf, y, uu, u, 0.0)
     return y
 
 
@@ -231,7 +231,7 @@ def controller_ss(params) -> tuple[float, DiscreteSS, DiscreteSS]:
 
 @njit(cache=True)
 def _run_loop(ap, bp, cp, near, decay, weight, ai, bi, ci, di, ad, bd, cd, dd, kp, on_measurement, r, u_min, u_max,
-              y_out, u_out, u_open):
+              y_out, u_out, u_open, quantum):
     """The loop (module doc); returns sum e_n^2. With u_open of the length of r,
     the command is u_open (open loop, for plant_error); else the controller's."""
     npl = ap.shape[0]
@@ -257,6 +257,8 @@ def _run_loop(ap, bp, cp, near, decay, weight, ai, bi, ci, di, ad, bd, cd, dd, k
             y += near[m] * u_out[n - m]
         for j in range(nt):
             y += weight[j] * z[j]
+        if quantum > 0.0:  # the sensor's resolution (m)
+            y = quantum * np.round(y / quantum)
         e = r[n] - y
         y_out[n] = y
         sq += e * e
@@ -325,9 +327,12 @@ class LoopResult:
 class Loop:
     """A plant and a valve range: simulate any controller of the family on any reference."""
 
-    def __init__(self, plant: FOTF, ts: float, u_min: float = -5.0, u_max: float = 5.0):
+    def __init__(self, plant: FOTF, ts: float, u_min: float = -5.0, u_max: float = 5.0, quantisation_m: float = 0.0):
         if not (u_min < 0 < u_max):
             raise BadInput(f"the valve range must contain the centre: [{u_min}, {u_max}] V")
+        if not (quantisation_m >= 0 and math.isfinite(quantisation_m)):
+            raise BadInput(f"the sensor quantisation must be >= 0 m, not {quantisation_m}")
+        self.quantisation_m = float(quantisation_m)
         self.plant_tf = plant
         self.ts = float(ts)
         self.u_min, self.u_max = float(u_min), float(u_max)
@@ -340,9 +345,10 @@ class Loop:
         ``controller``: controller parameters (pservo.controllers.ControllerParams),
         a controller with ``.params`` (the real-time one), or :class:`Gains`
         (a PID or FOPID with the default implementation)."""
-        params = getattr(controller, "params", controller)
-        if isinstance(params, Gains):
-            params = params.params(self.ts, self.u_min, self.u_max)
+        if isinstance(controller, Gains):
+            params = controller.params(self.ts, self.u_min, self.u_max)
+        else:
+            params = getattr(controller, "params", controller)
         if abs(params.ts - self.ts) > 1e-12 * self.ts:
             raise BadInput(f"the controller's sample time {params.ts:g} s is not the loop's {self.ts:g} s")
         r = np.ascontiguousarray(reference, dtype=float)
@@ -354,7 +360,7 @@ class Loop:
         u = np.empty_like(r)
         lo, hi = max(self.u_min, params.u_min), min(self.u_max, params.u_max)
         sq = _run_loop(p.ss.a, p.ss.b, p.ss.c, p.near, p.decay, p.weight, fi.a, fi.b, fi.c, fi.d, fd.a, fd.b, fd.c, fd.d,
-                       kp, params.derivative_on == "measurement", r, lo, hi, y, u, _NO_INPUT)
+                       kp, params.derivative_on == "measurement", r, lo, hi, y, u, _NO_INPUT, self.quantisation_m)
         return LoopResult(y=y, u=u, ise=float(sq) * self.ts)
 
     def _filters(self, params):

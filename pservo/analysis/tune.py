@@ -7,7 +7,17 @@ valve saturation by :class:`pservo.analysis.loopsim.Loop`;
     cost(g) = sum_ref ISE_ref(g) / ISE_ref(g0)
 
 with g0 the start, so each reference weighs the same whatever its scale
-(a saturated 10 cm step otherwise outweighs a sine by orders of magnitude).
+(a saturated 10 cm step otherwise outweighs a sine by orders of magnitude),
+subject to a robustness bound on the maximum sensitivity
+Ms = max_w |1 / (1 + C(e^{jw ts}) H(jw) zoh(w))| <= ``MS_MAX`` (the discrete
+controller as implemented; w on a log grid up to Nyquist), enforced by the
+penalty 1e3 (Ms - MS_MAX)^2. This is the constraint of Astrom and Hagglund's
+MIGO design (*Advanced PID Control*, ISA 2006, ch. 7). Without it ISE on a
+linear, noise-free model rewards gains without bound: measured, a FOPID
+tuned so (Kp 438, Ms 5.5 on its model) chatters the simulated rig's valve
+over its whole 0..10 V range on the sine, through the valve dynamics and
+sensor quantisation the model does not have. The paper's PID has Ms 1.9 on
+H, its FOPID 2.5 on H and 1.4 on H_FO.
 
 Search: Nelder-Mead simplex (Nelder and Mead, Computer Journal 7, 1965,
 308-313; scipy ``minimize(method="Nelder-Mead")``) on log-gains (all gains
@@ -37,6 +47,8 @@ from pservo.errors import BadInput, RunFailed
 from pservo.fractional import FOTF
 
 TRACK_REFS = ("sine", "step", "ramp", "multistep")
+#: Default bound on the maximum sensitivity of the tuned loop.
+MS_MAX = 2.0
 LAM_BOUNDS = (0.005, 1.0)
 MU_BOUNDS = (0.005, 1.99)
 
@@ -81,6 +93,8 @@ class TuneResult:
     seconds: float
     stages: list = field(default_factory=list)  #: (name, cost after the stage)
     implementation: object = None  #: the controller file's implementation (before/after use it)
+    ms_before: float = math.nan  #: maximum sensitivity at the start
+    ms_after: float = math.nan  #: maximum sensitivity tuned
 
     def params(self, ts: float, u_min: float, u_max: float):
         """The tuned controller's parameters (for pservo.controllers.save_controller_file)."""
@@ -99,12 +113,40 @@ def search_implementation(controller: str):
     return Implementation(method="oustaloup", w_low=1e-2, w_high=1e3, order=9)
 
 
-class _Cost:
-    """cost(g) = sum ISE_ref(g) / ISE_ref(norm); counts evaluations."""
+def controller_freqresp(params, w) -> np.ndarray:
+    """The discrete controller's frequency response at z = e^{jw ts} (w in rad/s),
+    term by term from its operator designs (pservo.controllers.realise)."""
+    from pservo.controllers.realise import design_operator
 
-    def __init__(self, loop: Loop, refs: dict, norm: dict, implementation):
+    w = np.asarray(w, dtype=float)
+    h = np.zeros(w.shape, dtype=complex)
+    for k, a in params.power_terms():
+        h += k if a == 0.0 else k * design_operator(a, params.ts, params.implementation).freqresp(w)
+    return h
+
+
+def _ms_grid(plant: FOTF, ts: float, points: int = 400):
+    from pservo.analysis.dft import zoh_factor
+
+    w = np.logspace(-2, math.log10(0.999 * math.pi / ts), points)
+    return w, plant.freqresp(w) * zoh_factor(w, ts)
+
+
+def max_sensitivity(plant: FOTF, params, points: int = 400, grid=None) -> float:
+    """Ms = max |1/(1 + C H zoh)| over w in [1e-2, Nyquist) rad/s, log grid of ``points``
+    (``grid``: (w, H zoh) precomputed by the tuner)."""
+    w, hz = grid if grid is not None else _ms_grid(plant, params.ts, points)
+    return float(np.max(1.0 / np.abs(1.0 + controller_freqresp(params, w) * hz)))
+
+
+class _Cost:
+    """cost(g) = sum ISE_ref(g) / ISE_ref(norm) + Ms penalty; counts evaluations."""
+
+    def __init__(self, loop: Loop, refs: dict, norm: dict, implementation, ms_max: float = math.inf):
         self.loop, self.refs, self.norm = loop, refs, norm
         self.implementation = implementation
+        self.ms_max = ms_max
+        self.grid = _ms_grid(loop.plant_tf, loop.ts)
         self.evaluations = 0
 
     def ise(self, g: Gains) -> dict:
@@ -115,6 +157,9 @@ class _Cost:
     def __call__(self, g: Gains) -> float:
         values = self.ise(g)
         total = sum(values[k] / self.norm[k] for k in values)
+        if math.isfinite(self.ms_max):
+            params = g.params(self.loop.ts, self.loop.u_min, self.loop.u_max, self.implementation)
+            total += 1e3 * max(0.0, max_sensitivity(self.loop.plant_tf, params, grid=self.grid) - self.ms_max) ** 2
         return total if math.isfinite(total) else 1e30
 
 
@@ -141,6 +186,7 @@ def tune(
     start: Gains | None = None,
     max_evals: int = 600,
     implementation=None,
+    ms_max: float = MS_MAX,
 ) -> TuneResult:
     """Tune a ``"pid"`` or ``"fopid"`` controller for ``plant`` (valve V -> m).
 
@@ -149,7 +195,8 @@ def tune(
     PID gains the FOPID starts from (``"fopid"``: a PID tuned first by default).
     ``max_evals`` bounds each Nelder-Mead stage. ``implementation``: that of
     the controller file (pservo.controllers.params.Implementation; the type's
-    default if None); ISE before and after are computed with it.
+    default if None); ISE before and after are computed with it. ``ms_max``:
+    the bound on the maximum sensitivity (math.inf: ISE alone).
     """
     if controller not in ("pid", "fopid"):
         raise BadInput(f"unknown controller type {controller!r}: expected pid or fopid")
@@ -166,7 +213,7 @@ def tune(
     if start is None:
         start = pid_start(plant)
         if controller == "fopid":
-            pid = tune(plant, "pid", refs, ts, u_min=u_min, u_max=u_max, max_evals=max_evals)
+            pid = tune(plant, "pid", refs, ts, u_min=u_min, u_max=u_max, max_evals=max_evals, ms_max=ms_max)
             stages.extend(pid.stages)
             evaluations += pid.evaluations
             start = pid.gains
@@ -177,7 +224,7 @@ def tune(
     norm = search.ise(start)
     if not all(math.isfinite(v) and v > 0 for v in norm.values()):
         raise RunFailed(f"the loop diverges at the start gains {start.expression()} on {plant}")
-    cost = _Cost(loop, refs, norm, search.implementation)
+    cost = _Cost(loop, refs, norm, search.implementation, ms_max)
 
     def gains_of(x, lam, mu):
         return Gains(math.exp(x[0]), math.exp(x[1]), math.exp(x[2]), lam, mu)
@@ -200,18 +247,23 @@ def tune(
         stages.append(("all five", c))
     gains = gains_of(x, lam, mu)
     # Before and after with the implementation the controller file will carry.
-    final = _Cost(loop, refs, norm, implementation)
+    final = _Cost(loop, refs, norm, implementation, ms_max)
     before = final.ise(start)
     after = final.ise(gains)
     cost_before = sum(before[k] / norm[k] for k in before)
     cost_after = sum(after[k] / norm[k] for k in after)
-    if not math.isfinite(cost_after) or cost_after > cost_before * (1 + 1e-9):
+    ms = [max_sensitivity(plant, g.params(ts, u_min, u_max, implementation), grid=final.grid) for g in (start, gains)]
+
+    def penalised(cost_value, ms_value):
+        return cost_value + (1e3 * max(0.0, ms_value - ms_max) ** 2 if math.isfinite(ms_max) else 0.0)
+
+    if not math.isfinite(cost_after) or penalised(cost_after, ms[1]) > penalised(cost_before, ms[0]) * (1 + 1e-9):
         raise RunFailed(f"the {controller} tuning diverged (cost {cost_after:g} against {cost_before:g} at the start)")
     if not check_loop_stable(plant, gains):
         stages.append(("stability test undecided", cost_after))
     return TuneResult(controller, start, gains, before, after, cost_before, cost_after,
                       evaluations + search.evaluations + cost.evaluations + final.evaluations,
-                      time.perf_counter() - t0, stages, implementation)
+                      time.perf_counter() - t0, stages, implementation, ms[0], ms[1])
 
 
 def check_loop_stable(plant: FOTF, gains: Gains) -> bool:
@@ -258,6 +310,7 @@ def tune_model(
     u_max: float = 5.0,
     protocol=None,
     map_points: int = 15,
+    ms_max: float = MS_MAX,
 ) -> tuple[TuneResult, "Path", "Path | None"]:
     """``pservo tune``: tune on a model (file, shipped name or expression), write
     the controller file (pservo.controllers.save_controller_file) and, with
@@ -276,7 +329,7 @@ def tune_model(
         raise BadInput(f"{model_spec} is a closed-loop model (set point -> position); tuning needs valve -> position")
     step_ts = ts if ts is not None else 1e-3
     refs = track_references(step_ts, protocol)
-    result = tune(model.tf, controller, refs, step_ts, u_min=u_min, u_max=u_max)
+    result = tune(model.tf, controller, refs, step_ts, u_min=u_min, u_max=u_max, ms_max=ms_max)
     out = Path(out_path) if out_path is not None else Path(f"{controller}-tuned.toml")
     params = result.params(step_ts, u_min, u_max)
     map_file = None
@@ -284,7 +337,7 @@ def tune_model(
         from pservo.analysis.figures import ise_map_figure
 
         loop = Loop(model.tf, step_ts, u_min, u_max)
-        lam = np.linspace(0.05, 1.0, map_points)
+        lam = np.linspace(0.005, 1.0, map_points)
         mu = np.linspace(0.05, 1.95, map_points)
         values = ise_map(loop, refs, result.gains, lam, mu)
         map_file = ise_map_figure(lam, mu, values, Path(map_path), best=(result.gains.lam, result.gains.mu))

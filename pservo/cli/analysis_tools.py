@@ -57,15 +57,17 @@ def fit_cmd(app: AppContext, run, method, output):
 @click.option("--ts", type=click.FloatRange(1e-5, 0.1), help="Sample time (s); default 1 ms.")
 @click.option("--u-max", type=click.FloatRange(0.01, 5.0), default=5.0, show_default=True,
               help="Valve saturation (V either side of centre).")
+@click.option("--ms-max", type=click.FloatRange(1.05, None), default=2.0, show_default=True,
+              help="Bound on the loop's maximum sensitivity (robustness); a large value tunes for ISE alone.")
 @click.option("--protocol", metavar="NAME|FILE", help="Track protocol giving the references (default the shipped one).")
 @click.pass_obj
-def tune_cmd(app: AppContext, model, controller, output, map_file, ts, u_max, protocol):
+def tune_cmd(app: AppContext, model, controller, output, map_file, ts, u_max, ms_max, protocol):
     """Tune a PID or PI^lambda D^mu on a model (valve -> position) for minimum ISE."""
     from pservo.analysis.tune import tune_model
 
     app.err.print(f"tuning {controller} on {model} (sine, step, ramp, multistep; valve +-{u_max:g} V) ...")
     result, path, map_path = tune_model(model, controller, output, map_file, ts=ts, u_min=-u_max, u_max=u_max,
-                                        protocol=protocol)
+                                        protocol=protocol, ms_max=ms_max)
     table = Table(title=f"{controller} tuned: {result.gains.expression()}", header_style="bold")
     table.add_column("reference")
     table.add_column("ISE before (m^2 s)", justify="right")
@@ -73,6 +75,7 @@ def tune_cmd(app: AppContext, model, controller, output, map_file, ts, u_max, pr
     for ref in result.ise_after:
         table.add_row(ref, _g(result.ise_before[ref]), _g(result.ise_after[ref]))
     table.add_row("cost (sum of ISE / ISE at start)", _g(result.cost_before), _g(result.cost_after))
+    table.add_row("max sensitivity Ms", _g(result.ms_before, 3), _g(result.ms_after, 3))
     table.caption = (f"start {result.start.expression()}; {result.evaluations} loop simulations in "
                      f"{result.seconds:.1f} s; controller file {path}" + (f"; map {map_path}" if map_path else ""))
     app.out.print(table)

@@ -207,7 +207,7 @@ def _report(result: DemoResult, out: Path, fast: bool, fitted: dict) -> None:
         refs = track_references(1e-3)
         loop = Loop(plant.tf, 1e-3)
         points = 6 if fast else 12
-        lam, mu = np.linspace(0.05, 1.0, points), np.linspace(0.05, 1.95, points)
+        lam, mu = np.linspace(0.005, 1.0, points), np.linspace(0.05, 1.95, points)
         ise_map_figure(lam, mu, ise_map(loop, refs, fo.gains, lam, mu), out / "figures" / "ise-map.png",
                        best=(fo.gains.lam, fo.gains.mu))
 
