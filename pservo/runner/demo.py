@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from pservo.errors import RunFailed
+from pservo.errors import PservoError, RunFailed
 
 #: The paper's Table 1, simulation part: ref -> (H+PID, H+FOPID, H_FO+PID, H_FO+FOPID).
 PAPER_TABLE1 = {
@@ -152,12 +152,18 @@ def run_demo(
             for c in ("pid", "fopid"):
                 stage(f"rig: {ref} with {c}")
                 duration = FAST_DURATIONS[ref] if fast else None
-                r = run_track(ref, controllers[c], duration=duration, device=dev, seed=seed + 3, **common)
+                try:
+                    r = run_track(ref, controllers[c], duration=duration, device=dev, seed=seed + 3, **common)
+                except PservoError as exc:  # refused before it moved (e.g. where the piston is)
+                    result.failed.append((f"rig {ref} {c}", str(exc)))
+                    _bring_back(dev)
+                    continue
                 result.runs.append(r.path)
                 if r.ok:
                     result.rig_ise[(ref, c)] = r.metrics.get("ise")
                 else:
                     result.failed.append((f"rig {ref} {c}", f"{r.status}: {r.reason}"))
+                    _bring_back(dev)
     finally:
         dev.close()
     from pservo.controllers import resolve_controller_params
@@ -185,6 +191,20 @@ def run_demo(
     result.summary_markdown = _summary(result, fast)
     (out / "report.md").write_text(result.summary_markdown + "\n")
     return result
+
+
+def _bring_back(dev, target_m: float = 0.3, kp_v_per_m: float = 4.0, ts: float = 1e-3, seconds: float = 3.0) -> None:
+    """After a failed run on the simulated rig (e.g. it left the soft limits and
+    stopped there), move the piston back to ``target_m`` under a P loop with no
+    run file, so that the demo's next test can start. Simulated device only:
+    the soft limits are the runner's, and a real rig is never driven here."""
+    if not getattr(dev, "virtual_clock", False):
+        return
+    centre = dev.valve.centre_v
+    for _ in range(int(seconds / ts)):
+        dev.command(centre + max(-1.0, min(1.0, kp_v_per_m * (target_m - dev.read().position))))
+        dev.advance(ts)
+    dev.centre()
 
 
 def _report(result: DemoResult, out: Path, fast: bool, fitted: dict) -> None:
