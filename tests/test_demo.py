@@ -52,3 +52,20 @@ def test_simulation_study_has_the_papers_structure(demo):
     # the tuned FOPID beats the tuned PID on the rig's sine and ramp
     assert result.rig_ise[("sine", "fopid")] < result.rig_ise[("sine", "pid")]
     assert result.rig_ise[("ramp", "fopid")] < result.rig_ise[("ramp", "pid")]
+
+
+def test_bring_back_returns_a_stranded_piston_inside_the_limits():
+    from pservo.devices import open_device
+    from pservo.runner.demo import _bring_back
+
+    dev = open_device("sim", None, 3)
+    try:
+        dev.command(dev.valve.centre_v + 1.0)  # drive it to the end: outside the 0.55 m soft limit
+        for _ in range(1500):
+            dev.advance(1e-3)
+        assert dev.read().position > 0.55
+        _bring_back(dev)
+        assert abs(dev.read().position - 0.3) < 0.005  # stick-slip leaves millimetres
+        assert dev.last_command_v == dev.valve.centre_v
+    finally:
+        dev.close()
