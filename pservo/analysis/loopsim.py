@@ -229,7 +229,7 @@ def controller_ss(params) -> tuple[float, DiscreteSS, DiscreteSS]:
     return kp, (_parallel(ints) if ints else _EMPTY), (_parallel(ders) if ders else _EMPTY)
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath={"reassoc", "contract"})  # reassociation lets the history sum vectorise
 def _run_loop(ap, bp, cp, near, decay, weight, ai, bi, ci, di, ad, bd, cd, dd, kp, on_measurement, r, u_min, u_max,
               y_out, u_out, u_open, quantum):
     """The loop (module doc); returns sum e_n^2. With u_open of the length of r,
