@@ -250,8 +250,9 @@ def tune(
     final = _Cost(loop, refs, norm, implementation, ms_max)
     before = final.ise(start)
     after = final.ise(gains)
-    cost_before = sum(before[k] / norm[k] for k in before)
-    cost_after = sum(after[k] / norm[k] for k in after)
+    # reported cost: normalised by the start's ISE with this implementation (so the start is len(refs))
+    cost_before = float(len(before))
+    cost_after = sum(after[k] / before[k] for k in after)
     ms = [max_sensitivity(plant, g.params(ts, u_min, u_max, implementation), grid=final.grid) for g in (start, gains)]
 
     def penalised(cost_value, ms_value):

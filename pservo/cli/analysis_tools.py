@@ -100,7 +100,7 @@ def report_cmd(app: AppContext, runs, fmt, figures):
         for t in report.tables(rows):
             table = Table(title=t.title, header_style="bold")
             for i, col in enumerate(t.columns):
-                table.add_column(col, justify="left" if i == 0 else "right")
+                table.add_column(col, justify="left" if i == 0 else "right", overflow="fold")
             for row in t.rows:
                 table.add_row(*row)
             app.out.print(table)
