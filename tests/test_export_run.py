@@ -57,3 +57,14 @@ def test_bad_export(run, tmp_path):
     assert res.exit_code == 2 and "cannot write" in res.output
     res = CliRunner().invoke(cli, ["export", str(run), "--format", "mat", "-o", str(tmp_path / "x.mat")])
     assert res.exit_code == 0 and (tmp_path / "x.mat").exists()
+
+
+def test_interrupted_run_exports_what_it_holds_and_says_so(tmp_path):
+    rf = RunFile.create(tmp_path, "track", device={"kind": "sim"}, rig={}, protocol={}, controller={}, seed=1)
+    n = 20
+    rf.append(np.vstack([np.arange(n) * 1e-3] + [np.zeros(n)] * 6))
+    rf._h5.close()  # the writer dies: status stays "running"
+    out = export_run(rf.path, "csv")
+    text = out.read_text()
+    assert "# status: running" in text and "# note: interrupted run" in text
+    assert len([line for line in text.splitlines() if not line.startswith("#")]) == 1 + n
