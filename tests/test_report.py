@@ -83,6 +83,6 @@ def test_cli_report_formats_and_figures(tmp_path):
     assert res.exit_code == 0 and json.loads(res.output)[0]["ise"] == pytest.approx(4e-3)
     res = CliRunner().invoke(cli, ["report", str(p), "--figures", str(tmp_path / "fig")])
     assert res.exit_code == 0 and "H + pid" in res.output
-    assert (tmp_path / "fig" / f"{p.stem}.png").stat().st_size > 1000
+    assert (tmp_path / "fig" / f"{p.stem}-sine-H-pid.png").stat().st_size > 1000
     res = CliRunner().invoke(cli, ["report", str(tmp_path / "nothing.h5")])
     assert res.exit_code == 2

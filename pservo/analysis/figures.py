@@ -10,6 +10,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -144,7 +145,11 @@ def report_figures(paths, out_dir, fits: dict | None = None) -> list[Path]:
         record = open_run(Path(p))
         stem = Path(p).stem
         if record.kind == "track" and len(record.signals.get("t", ())) > 1:
-            written.append(track_figure(record, out_dir / f"{stem}.png"))
+            from pservo.analysis.report import controller_label, plant_label, reference_label
+
+            plant = plant_label(record).replace("model:", "")
+            name = re.sub(r"[^A-Za-z0-9._+-]", "_", f"{stem}-{reference_label(record)}-{plant}-{controller_label(record)}")
+            written.append(track_figure(record, out_dir / f"{name}.png"))
         elif record.kind == "identify-step":
             done = {f.method: f for f in (fits or {}).get(Path(p), [])}
             try:
