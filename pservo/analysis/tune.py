@@ -27,10 +27,17 @@ gradient, and the cost has kinks where the valve saturates. As the paper
 does for the FOPID: start from the PID gains (lambda = mu = 1), tune lambda
 and mu, then all five. PID start: P crossover where the plant's phase is
 -120 deg (60 deg margin), Ki = Kp w_c / 20, Kd = Kp / (4 w_c).
+The search simulates FOPIDs with an Oustaloup design of their operators
+(closed form, ~1 ms per new order); the ISE before and after, and the costs
+reported (normalised by the start, so the start reads len(refs)), use the
+implementation the controller file carries (the least-squares design by
+default, ~90 ms per new order).
 
-A tuning diverges when the cost is not finite at the start, when the result is
-worse than the start, or when the tuned loop (ideal controller, continuous
-plant) is unstable: RunFailed.
+A tuning diverges when the cost is not finite at the start, when the result
+(penalised cost) is worse than the start, or when the tuned loop (ideal
+controller, continuous plant) is unstable: RunFailed. Measured by
+bench/tuning.py: FOPID on H_FO (its PID first) about 11 s, 1100 loop
+simulations of the four references (6.7 ms each).
 """
 
 from __future__ import annotations
