@@ -52,7 +52,7 @@ class FitResult:
     expression: str  #: the model as text in s (parseable by pservo.fractional.parse)
     parameters: dict  #: name -> value
     uncertainties: dict  #: name -> one standard deviation
-    J: float  #: the minimised cost (sum of squared residuals; m^2 for tf3 per sample)
+    J: float  #: the minimised cost (m^2): squared position residuals summed over the samples (tf3) or the harmonics (int, fo; amplitudes as in dft)
     fit_percent: float  #: MATLAB compare fit %, of the simulated response against the record
     n_points: int  #: samples (tf3) or harmonics (int, fo) fitted
     extra: dict = field(default_factory=dict)  #: method details (harmonics, window, ...)
