@@ -100,7 +100,8 @@ def test_track_signals_and_overrides():
     ms = track_plan(proto, "multistep", duration=1.0)
     levels = proto.table("multistep")["levels"]
     assert len(np.unique(np.flatnonzero(np.diff(ms.reference)))) <= len(levels) - 1
-    assert ms.reference[0] == pytest.approx(0.3 + 0.1 * levels[0])
+    table = proto.table("multistep")
+    assert ms.reference[0] == pytest.approx(table["offset_m"] + table["amplitude_m"] * levels[0])
     assert track_plan(proto, "sine", controller="pid").controller == "pid"
 
 

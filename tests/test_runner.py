@@ -16,6 +16,7 @@ import pytest
 from pservo.controllers.base import Controller
 from pservo.devices.base import Device, Sample
 from pservo.errors import BadInput, DeviceError
+from pservo.protocols import load_protocol
 from pservo.runner import execute_plan, run_identify, run_track, run_warmup
 from pservo.store.rigfile import resolve_rig
 from pservo.store.runfile import open_run
@@ -223,7 +224,8 @@ def test_model_device_track(tmp_path):
     result = run_track("ramp", "4", device="model:H", runs_dir=tmp_path, seed=1)
     assert result.status == "complete"
     # the integrating model under a P loop: ramp following error -> rate / (Kp2 kp) (Kp2 = 2.325 m/s/V)
-    rate = 0.1 / 1.4
+    ramp = load_protocol(None, "track").table("ramp")
+    rate = ramp["amplitude_m"] / ramp["duration_s"]
     e_final = rate / (2.325 * 4.0)
     rec = open_run(result.path)
     e = rec.signals["reference"][:-1] - rec.signals["position"][:-1]

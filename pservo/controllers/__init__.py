@@ -24,7 +24,13 @@ from pservo.controllers.sumofpowers import SumOfPowersController
 from pservo.errors import BadInput
 
 #: Names that mean the paper's controllers.
-SHIPPED_CONTROLLERS = {"pid": "laski/pid.toml", "fopid": "laski/fopid.toml"}
+SHIPPED_CONTROLLERS = {
+    "pid": "laski/pid.toml",
+    "fopid": "laski/fopid.toml",
+    # the same with the simulation study's valve limit (+-0.35 V)
+    "pid-study": "laski/pid-study.toml",
+    "fopid-study": "laski/fopid-study.toml",
+}
 
 
 def controller_from_params(params: ControllerParams) -> SumOfPowersController:

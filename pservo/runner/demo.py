@@ -38,15 +38,10 @@ PAPER_TABLE1 = {
 #: The paper's Table 1, experiment on the rig: ref -> (PID, FOPID); None: not given.
 PAPER_RIG = {"sine": (0.00142, 0.00029), "ramp": (0.00007, 0.00005), "multistep": (None, 0.00766)}
 REFS = ("sine", "step", "ramp", "multistep")
-#: The simulation study's valve saturation (V either side of centre), applied as
-#: the controllers' output limits (with their anti-windup): the value found
-#: closest to Table 1: the lowest that keeps the sine unsaturated on both plants (at
-#: 0.3 V the FOPID saturates on H_FO and its sine ratio falls from 27 to 20).
-STUDY_VALVE_V = 0.35
-#: The study's references where they differ from the track protocol's defaults
-#: (kept for the rig): the longest ramp the 0.1..0.5 m range allows; the multi-step
-#: amplitude that gives the paper's PID ISE (0.01309) at this saturation.
-STUDY_OVERRIDES = {"ramp": {"amplitude": 0.4, "offset": 0.1}, "multistep": {"amplitude": 0.11}}
+#: The simulation study's controllers: the paper's PID and FOPID with the valve
+#: limited to +-0.35 V (calibrations/laski/*-study.toml, where the choice is explained);
+#: its references are the track protocol's defaults.
+STUDY_CONTROLLERS = {"pid": "pid-study", "fopid": "fopid-study"}
 #: Shorter tests of the fast configuration (s).
 FAST_DURATIONS = {"sine": 4.0, "step": 1.4, "ramp": 1.4, "multistep": 6.0}
 
@@ -166,20 +161,12 @@ def run_demo(
                     _bring_back(dev)
     finally:
         dev.close()
-    from pservo.controllers import resolve_controller_params
-
-    study = {}
-    for c in ("pid", "fopid"):  # the paper's controllers with the study's valve saturation
-        study[c] = out / "controllers" / f"{c}-study.toml"
-        params = resolve_controller_params(c).replace(u_min=-STUDY_VALVE_V, u_max=STUDY_VALVE_V)
-        save_controller_file(study[c], params.replace(description=f"{params.description}; valve +-{STUDY_VALVE_V} V"))
     for ref in REFS:
         for p in ("H", "H_fo"):
             for c in ("pid", "fopid"):
                 stage(f"simulation: {ref} on {p} with {c}")
                 duration = FAST_DURATIONS[ref] if fast else None
-                r = run_track(ref, str(study[c]), duration=duration, device=f"model:{p}", seed=seed + 4,
-                              **STUDY_OVERRIDES.get(ref, {}), **common)
+                r = run_track(ref, STUDY_CONTROLLERS[c], duration=duration, device=f"model:{p}", seed=seed + 4, **common)
                 result.runs.append(r.path)
                 if r.ok:
                     result.sim_ise[(ref, p, c)] = r.metrics.get("ise")
@@ -191,6 +178,12 @@ def run_demo(
     result.summary_markdown = _summary(result, fast)
     (out / "report.md").write_text(result.summary_markdown + "\n")
     return result
+
+
+def _study_valve_v() -> float:
+    from pservo.controllers import resolve_controller_params
+
+    return resolve_controller_params(STUDY_CONTROLLERS["pid"]).u_max
 
 
 def _bring_back(dev, target_m: float = 0.3, kp_v_per_m: float = 4.0, ts: float = 1e-3, seconds: float = 3.0) -> None:
@@ -250,8 +243,8 @@ def _summary(result: DemoResult, fast: bool) -> str:
             lines.append(f"| {c} | `{t.gains.expression()}` | {t.cost_before:.3g} | {t.cost_after:.3g} |")
         lines.append("")
     lines += ["## Simulation study beside the paper's Table 1", "",
-              f"The paper's PID and FOPID on model:H and model:H_fo, valve +-{STUDY_VALVE_V} V; "
-              "references of the track protocol" + "".join(f", {k} {v}" for k, v in STUDY_OVERRIDES.items()) + ".", "",
+              f"The paper's PID and FOPID on model:H and model:H_fo, valve +-{_study_valve_v()} V "
+              "(`pid-study`, `fopid-study`); the track protocol's references.", "",
               "| reference | H+PID | H+FOPID | H_FO+PID | H_FO+FOPID | PID/FOPID (H, H_FO) | paper: H+PID | H+FOPID | H_FO+PID | H_FO+FOPID | paper ratios |",
               "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for ref in REFS:
