@@ -30,8 +30,8 @@ def check(app: AppContext, duration: float, fmt: str) -> None:
     from pservo.devices import open_device
     from pservo.devices.check import check_device
 
-    app.err.print(f"checking {app.device} for {duration:g} s (valve held at centre)")
     with open_device(app.device, app.rig, app.seed, app.realtime) as device:
+        app.err.print(f"checking {app.device} for {duration:g} s (valve held at centre)")
         report = check_device(device, duration_s=duration)
     if fmt == "json":
         app.out.print_json(json.dumps(report.as_dict(), default=str))
