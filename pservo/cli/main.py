@@ -15,7 +15,25 @@ from pservo.errors import PservoError
 
 
 class _Group(click.Group):
-    """Turns every library error into one line on stderr and its exit status."""
+    """Turns every error, the library's and click's usage errors alike, into one
+    line on stderr and its exit status (design.md: 2 for bad usage or input)."""
+
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+        if not standalone_mode:
+            return super().main(args, prog_name, complete_var, standalone_mode, **extra)
+        try:
+            rv = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except click.UsageError as exc:
+            hint = f" (see '{exc.ctx.command_path} --help')" if exc.ctx is not None else ""
+            click.echo(f"pservo: error: {exc.format_message()}{hint}", err=True)
+            sys.exit(exc.exit_code)
+        except click.ClickException as exc:
+            click.echo(f"pservo: error: {exc.format_message()}", err=True)
+            sys.exit(exc.exit_code)
+        except click.exceptions.Abort:
+            click.echo("pservo: aborted", err=True)
+            sys.exit(130)
+        sys.exit(rv if isinstance(rv, int) else 0)
 
     def invoke(self, ctx: click.Context):
         try:
@@ -79,4 +97,4 @@ _register()
 
 
 def main() -> None:
-    cli(prog_name="pservo")
+    cli.main(prog_name="pservo")
