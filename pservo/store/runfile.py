@@ -139,6 +139,20 @@ def _create_unique(runs_dir: Path, kind: str, moment: _dt.datetime) -> tuple[Pat
     raise BadInput(f"cannot find a free run-file name in {runs_dir} for {stamp}-{kind}")
 
 
+_TEXT = h5py.string_dtype("utf-8")
+
+
+def _write_at(dsid, start: int, values: np.ndarray) -> None:
+    """Write 1-D ``values`` at ``start`` of a resizable 1-D dataset, growing it to fit.
+    h5py's low-level calls: a third of the cost of ``ds.resize`` + ``ds[a:b] = v``."""
+    end = start + values.size
+    if dsid.shape[0] < end:
+        dsid.set_extent((end,))
+    file_space = dsid.get_space()
+    file_space.select_hyperslab((start,), (values.size,))
+    dsid.write(h5py.h5s.create_simple((values.size,)), file_space, values)
+
+
 class RunFile:
     """The writer of one run file.
 
@@ -154,6 +168,11 @@ class RunFile:
         self.n_events = 0
         self.closed = False
         self._pending: list = []
+        # The datasets stay open while the file is: opening one by path costs ~50 us,
+        # and closing it drops its chunk cache, so that the next write of a partial
+        # chunk read it back from disk first (a pread per write).
+        self._signal_ids = {name: h5["signals"][name].id for name in SIGNAL_NAMES}
+        self._event_ds = tuple(h5["events"][name] for name in ("t", "code", "text"))
 
     @classmethod
     def create(
@@ -214,9 +233,10 @@ class RunFile:
 
     # writing ---------------------------------------------------------------
     # A block is written in steps (one signal per step, then the events, then
-    # the flush) so that a paced loop can spread it over several ticks: one
-    # step costs ~50..200 us, a whole block with its flush ~0.5..1.5 ms
-    # (h5py 3.16, measured here), more than a 1 ms tick's slack.
+    # the flush) so that a paced loop can spread it over several ticks. With
+    # the datasets kept open, one step costs ~20..50 us alone (an event field
+    # ~50 us, the flush ~20 us; h5py 3.16, measured here), 3..5x that next to
+    # a running CAN loop; the whole block at once is too much for one tick's slack.
     @property
     def pending(self) -> bool:
         """A staged block is not yet fully written."""
@@ -251,12 +271,7 @@ class RunFile:
         step = self._pending.pop(0)
         if step[0] == "signal":
             _, name, values, end = step
-            # h5py's low-level calls: a third of the cost of ds.resize + ds[a:b] = v
-            dsid = self._h5["signals"][name].id
-            dsid.set_extent((end,))
-            file_space = dsid.get_space()
-            file_space.select_hyperslab((end - values.size,), (values.size,))
-            dsid.write(h5py.h5s.create_simple((values.size,)), file_space, values)
+            _write_at(self._signal_ids[name], end - values.size, values)
         elif step[0] == "events":
             _, index, start, events = step
             self._write_event_field(index, start, events)
@@ -286,10 +301,11 @@ class RunFile:
         self._h5.flush()
 
     def _write_event_field(self, index: int, start: int, events: list[tuple[float, str, str]]) -> None:
-        ds = self._h5["events"][("t", "code", "text")[index]]
-        end = start + len(events)
-        ds.resize((end,))
-        ds[start:end] = [float(e[0]) for e in events] if index == 0 else [str(e[index]) for e in events]
+        if index == 0:
+            values = np.array([float(e[0]) for e in events], dtype=np.float64)
+        else:
+            values = np.array([str(e[index]) for e in events], dtype=_TEXT)
+        _write_at(self._event_ds[index].id, start, values)
 
     def set_attrs(self, **attrs) -> None:
         """Set root attributes (dicts and lists as JSON)."""
