@@ -107,6 +107,9 @@ class CanDevice(Device):
         self.rig = rig  #: the rig description it was opened from, if any
         self.config = config
         self.layout = layout if layout is not None else make_layout(config)
+        # our own frames, which udp_multicast (and a loopback interface) hands back to us:
+        # dropped before decoding (a few us each, one per tick)
+        self._own_ids = self.layout.ids_of("command", "sync", "start")
         self._own_bus = bus is None
         self._bus = bus if bus is not None else open_bus(config)
         self._ts = config.sample_time_s
@@ -200,6 +203,9 @@ class CanDevice(Device):
         if msg is None:
             return
         self.stats["frames"] += 1
+        if msg.arbitration_id in self._own_ids and not msg.is_error_frame:
+            self.stats["ignored"] += 1  # our own frame echoed back (or the same id in the other format)
+            return
         got: Received | None = self.layout.classify(msg)
         if got is None or got.kind in ("command", "sync", "start"):  # others' frames, or our own echoed back
             self.stats["ignored"] += 1

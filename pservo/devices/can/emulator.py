@@ -114,6 +114,7 @@ class Emulator:
         self.rig = rig
         self.config = config if config is not None else parse_can_section(rig.raw, rig.path)
         self.layout: Layout = make_layout(self.config)
+        self._own_ids = self.layout.ids_of("sensors", "heartbeat")  # ours echoed back: dropped undecoded
         self.plant = plant if plant is not None else default_plant(rig, seed)
         if not self.plant.virtual_clock:
             raise BadInput("emulator: the plant must be a virtual-clock device (sim or model)")
@@ -240,6 +241,9 @@ class Emulator:
     def _handle(self, msg: can.Message) -> None:
         if self._bus_off:
             return  # a bus-off node hears nothing
+        if msg.arbitration_id in self._own_ids and not msg.is_error_frame:
+            self.stats["ignored"] += 1
+            return
         got = self.layout.classify(msg)
         if got is None or got.kind not in ("command", "sync", "start"):
             self.stats["ignored"] += 1  # our own frames echoed back, or other nodes'

@@ -87,6 +87,11 @@ class Layout(ABC):
     def has_sync(self) -> bool:
         return self._sync_id() is not None
 
+    def ids_of(self, *kinds: str) -> frozenset[int]:
+        """The arbitration ids of these kinds of frame, e.g. a side's own frames
+        echoed back to it, which it can drop without decoding them."""
+        return frozenset(fid for fid, kind in self._kinds.items() if kind in kinds)
+
     def frame_ids(self) -> dict[str, int]:
         """kind -> arbitration id, for descriptions."""
         return {kind: fid for fid, kind in self._kinds.items()}
