@@ -15,12 +15,44 @@ so first-time costs are not counted. ``wait(k)`` returns the tick's lateness: it
 A tick later than the next deadline (lateness >= ts) is an overrun; the
 loop then runs the late ticks back to back, so sample k always belongs to
 the deadline t_0 + k ts.
+
+The spin margin is what a wake-up may overshoot and still be on time. Measured
+on this 2-core VM, ``time.sleep(0.8 ms)`` overshoots by p50 ~75..110 us, p99
+~210..270 us, with both SCHED_OTHER and SCHED_FIFO: a 200 us margin made 1..3 %
+of the ticks late by itself, so it is 400 us. :func:`low_timer_slack` takes
+the 50 us default timer slack off a SCHED_OTHER thread's sleeps (the kernel
+already ignores it for real-time threads).
 """
 
 from __future__ import annotations
 
+import ctypes
 import math
+import sys
 import time
+from contextlib import contextmanager
+
+_PR_SET_TIMERSLACK, _PR_GET_TIMERSLACK = 29, 30
+
+
+@contextmanager
+def low_timer_slack(slack_ns: int = 1):
+    """The calling thread's timer slack at ``slack_ns`` for the block (Linux;
+    elsewhere, or if refused, nothing happens), then back to what it was."""
+    prctl, previous = None, None
+    if sys.platform.startswith("linux"):
+        try:
+            prctl = ctypes.CDLL(None, use_errno=True).prctl
+            previous = prctl(_PR_GET_TIMERSLACK, 0, 0, 0, 0)
+            if previous <= 0 or prctl(_PR_SET_TIMERSLACK, int(slack_ns), 0, 0, 0) != 0:
+                prctl = None
+        except (OSError, AttributeError):
+            prctl = None
+    try:
+        yield
+    finally:
+        if prctl is not None:
+            prctl(_PR_SET_TIMERSLACK, previous, 0, 0, 0)
 
 
 class VirtualClock:
@@ -40,7 +72,7 @@ class DeadlineClock:
 
     paced = True
 
-    def __init__(self, ts_s: float, spin_s: float = 200e-6):
+    def __init__(self, ts_s: float, spin_s: float = 400e-6):
         self.ts = float(ts_s)
         self.spin = float(spin_s)
         self._t0 = 0.0

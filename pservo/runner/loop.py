@@ -23,6 +23,7 @@ import datetime
 import gc
 import math
 import time
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -32,7 +33,7 @@ from pservo.analysis.metrics import error_metrics, lateness_stats
 from pservo.controllers.base import Controller
 from pservo.devices.base import Device
 from pservo.protocols.plans import Plan
-from pservo.runner.clock import DeadlineClock, VirtualClock
+from pservo.runner.clock import DeadlineClock, VirtualClock, low_timer_slack
 from pservo.runner.safety import SafetyMonitor, SafetyStop
 from pservo.runner.stopping import HurryStop, StopRequest
 from pservo.store.runfile import SIGNALS, RunFile, iso_utc
@@ -122,58 +123,59 @@ def run_loop(
         if paced:
             gc.collect()
             gc.disable()  # a collection in the loop costs milliseconds
-        for k in range(n):
-            late = clock.wait(k) if k else math.nan
-            t = k * ts
-            if k in marks:
-                events.extend((t, code, text) for code, text in marks[k])
-            s = device.read()
-            r = reference[k]
-            monitor.check(s, r, last_valve)
-            u = controller.update(r, s.position)
-            if not math.isfinite(u):
-                raise SafetyStop(f"the controller's output is not finite ({u!r})")
-            v = device.command(centre + u)
-            last_valve = v
-            col = data[:, k]
-            col[T] = t
-            col[REF] = r
-            col[POS] = s.position
-            col[VALVE] = v
-            col[P1] = s.p1
-            col[P2] = s.p2
-            col[LATE] = late
-            recorded = k + 1
-            sat = u <= controller.u_min or u >= controller.u_max or v != centre + u
-            if sat:
-                saturated += 1
-                if not in_sat and sat_events < MAX_SATURATION_EVENTS:
-                    sat_events += 1
-                    events.append((t, "saturation", f"valve command {centre + u:.3f} V saturated, sent {v:.3f} V"))
-            in_sat = sat
-            if recorded - written >= block and not runfile.pending:
-                runfile.stage(data[:, written:recorded], events)
-                events = []
-                written = recorded
-                if not stepped:
-                    runfile.write_all()
-                if progress is not None:
-                    progress(Progress(plan.phase_at(k), recorded, n, t, plan.duration_s, r - s.position, paced))
-            elif stepped and runfile.pending:
-                runfile.write_step()
-            device.advance(ts)
-            if k == 0 and paced:
-                # The schedule starts after the first tick, whose first-time costs
-                # (JIT compilation, caches, the first file writes) are not the loop's,
-                # and a little later still, for writing where it starts: run time t
-                # is wall time clock_origin_unix + t (s since the epoch).
-                origin = time.time() + SCHEDULE_DELAY_S
-                clock.start(SCHEDULE_DELAY_S)
-                runfile.set_attrs(clock_origin_unix=origin, clock_origin=iso_utc(
-                    datetime.datetime.fromtimestamp(origin, datetime.timezone.utc)))
-            if stop.requested:
-                status, reason = "aborted", stop.reason
-                break
+        with low_timer_slack() if paced else nullcontext():  # sleeps end closer to when asked
+            for k in range(n):
+                late = clock.wait(k) if k else math.nan
+                t = k * ts
+                if k in marks:
+                    events.extend((t, code, text) for code, text in marks[k])
+                s = device.read()
+                r = reference[k]
+                monitor.check(s, r, last_valve)
+                u = controller.update(r, s.position)
+                if not math.isfinite(u):
+                    raise SafetyStop(f"the controller's output is not finite ({u!r})")
+                v = device.command(centre + u)
+                last_valve = v
+                col = data[:, k]
+                col[T] = t
+                col[REF] = r
+                col[POS] = s.position
+                col[VALVE] = v
+                col[P1] = s.p1
+                col[P2] = s.p2
+                col[LATE] = late
+                recorded = k + 1
+                sat = u <= controller.u_min or u >= controller.u_max or v != centre + u
+                if sat:
+                    saturated += 1
+                    if not in_sat and sat_events < MAX_SATURATION_EVENTS:
+                        sat_events += 1
+                        events.append((t, "saturation", f"valve command {centre + u:.3f} V saturated, sent {v:.3f} V"))
+                in_sat = sat
+                if recorded - written >= block and not runfile.pending:
+                    runfile.stage(data[:, written:recorded], events)
+                    events = []
+                    written = recorded
+                    if not stepped:
+                        runfile.write_all()
+                    if progress is not None:
+                        progress(Progress(plan.phase_at(k), recorded, n, t, plan.duration_s, r - s.position, paced))
+                elif stepped and runfile.pending:
+                    runfile.write_step()
+                device.advance(ts)
+                if k == 0 and paced:
+                    # The schedule starts after the first tick, whose first-time costs
+                    # (JIT compilation, caches, the first file writes) are not the loop's,
+                    # and a little later still, for writing where it starts: run time t
+                    # is wall time clock_origin_unix + t (s since the epoch).
+                    origin = time.time() + SCHEDULE_DELAY_S
+                    clock.start(SCHEDULE_DELAY_S)
+                    runfile.set_attrs(clock_origin_unix=origin, clock_origin=iso_utc(
+                        datetime.datetime.fromtimestamp(origin, datetime.timezone.utc)))
+                if stop.requested:
+                    status, reason = "aborted", stop.reason
+                    break
     except SafetyStop as exc:
         status, reason = "failed", str(exc)
     except HurryStop as exc:
