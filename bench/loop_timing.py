@@ -10,6 +10,11 @@ p99 <= 100 us and no overrun on this 2-core machine.
     .venv/bin/python bench/loop_timing.py --duration 5    # a quick look
     .venv/bin/python bench/loop_timing.py --device sim    # sim paced (--realtime), no CAN
     .venv/bin/python bench/loop_timing.py --fifo          # both processes SCHED_FIFO (needs root/CAP_SYS_NICE)
+    .venv/bin/python bench/loop_timing.py --pin --mlock   # also: loop and emulator on two cores, mlockall
+
+--pin and --mlock are there to repeat the measurement; on this 2-core VM
+neither helped (pinned, 2 x 20 s FIFO: p99 63 / 57 us, 97 / 61 overruns
+against 29 / 44 us, 27 / 48 unpinned; mlockall within the run-to-run spread).
 
 On a machine shared with other work, the kernel's fair scheduler preempts the
 loop for a few ms at a time; SCHED_FIFO (what a real rig's PC would use)
@@ -32,7 +37,7 @@ sys.path.insert(0, str(ROOT))
 
 from pservo.devices.can.emulator import EmulatorProcess  # noqa: E402
 from pservo.runner import run_track  # noqa: E402
-from pservo.runner.clock import DeadlineClock  # noqa: E402
+from pservo.runner.clock import DeadlineClock, low_timer_slack  # noqa: E402
 from pservo.store.runfile import open_run  # noqa: E402
 
 CAN_RIG = ROOT / "calibrations" / "laski" / "rig-can-dbc.toml"
@@ -46,12 +51,30 @@ def _fifo(pid: int, priority: int) -> bool:
         return False
 
 
+def _pin(pid: int, cpu: int) -> bool:
+    try:
+        os.sched_setaffinity(pid, {cpu})
+        return True
+    except (OSError, AttributeError):
+        return False
+
+
+def _mlockall() -> bool:
+    import ctypes
+
+    try:
+        return ctypes.CDLL(None, use_errno=True).mlockall(1 | 2) == 0  # MCL_CURRENT | MCL_FUTURE
+    except (OSError, AttributeError):
+        return False
+
+
 def _empty_loop_lateness(seconds: float, ts: float) -> np.ndarray:
-    """The machine's floor: the same deadline clock with no work in the ticks."""
+    """The machine's floor: the same deadline clock (and timer slack) with no work in the ticks."""
     clock = DeadlineClock(ts)
-    clock.start()
     n = int(seconds / ts)
-    return np.array([clock.wait(k) for k in range(1, n + 1)])
+    with low_timer_slack():
+        clock.start()
+        return np.array([clock.wait(k) for k in range(1, n + 1)])
 
 
 def main() -> None:
@@ -60,15 +83,24 @@ def main() -> None:
     ap.add_argument("--ts", type=float, default=1e-3, help="sample time (s), default 1 ms")
     ap.add_argument("--device", choices=["can", "sim"], default="can")
     ap.add_argument("--fifo", action="store_true", help="SCHED_FIFO for the loop (and the emulator)")
+    ap.add_argument("--pin", action="store_true",
+                    help="pin the loop and the emulator to two different cores (2+ cores); measured here it did not help")
+    ap.add_argument("--mlock", action="store_true", help="mlockall(MCL_CURRENT | MCL_FUTURE) the loop's process")
     args = ap.parse_args()
 
     emulator, emu_fifo = None, False
     loop_fifo = args.fifo and _fifo(0, 60)
+    locked = args.mlock and _mlockall()
+    cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    # the loop on the last core, the emulator on the first (which takes most device interrupts here)
+    pinned = args.pin and len(cpus) >= 2 and _pin(0, cpus[-1])
     floor = _empty_loop_lateness(3.0, args.ts)
     try:
         if args.device == "can":
             emulator = EmulatorProcess(CAN_RIG, seed=1, args=("--duration", f"{args.duration + 60:g}")).start()
             emu_fifo = args.fifo and _fifo(emulator.process.pid, 50)
+            if pinned:
+                _pin(emulator.process.pid, cpus[0])
             time.sleep(0.5)
         with tempfile.TemporaryDirectory() as runs:
             t0 = time.perf_counter()
@@ -88,7 +120,9 @@ def main() -> None:
     rows = [
         ("device", f"{args.device}" + (" (emulator in a 2nd process, udp_multicast)" if args.device == "can" else " --realtime")),
         ("scheduling", f"loop {'SCHED_FIFO' if loop_fifo else 'SCHED_OTHER'}"
-                       + (f", emulator {'SCHED_FIFO' if emu_fifo else 'SCHED_OTHER'}" if args.device == "can" else "")),
+                       + (f", emulator {'SCHED_FIFO' if emu_fifo else 'SCHED_OTHER'}" if args.device == "can" else "")
+                       + (f"; loop pinned to cpu {cpus[-1]}" + (f", emulator to cpu {cpus[0]}" if args.device == "can" else "")
+                          if pinned else "; not pinned") + ("; mlockall" if locked else "")),
         ("run status", f"{result.status} {result.reason}".strip()),
         ("sample time", f"{args.ts * 1e3:g} ms"),
         ("paced ticks", f"{late.size}  (run {result.summary['duration_s']:.1f} s, wall {wall:.1f} s)"),
