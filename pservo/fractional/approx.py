@@ -67,8 +67,30 @@ def _band_grid(w_low: float, w_high: float, points: int = ERROR_GRID_POINTS) -> 
     return np.logspace(math.log10(w_low), math.log10(w_high), points)
 
 
+class _BandApprox:
+    """What every approximation shares: its errors against the exact target,
+    measured on a log grid of its band when it is made (``max_mag_db``,
+    ``max_phase_deg``). Subclasses define ``freqresp``, ``poles``, ``target``,
+    ``w_low`` and ``w_high``."""
+
+    def _measure_band(self) -> None:
+        mag, phase = self.errors(_band_grid(self.w_low, self.w_high))
+        object.__setattr__(self, "max_mag_db", float(np.max(np.abs(mag))))
+        object.__setattr__(self, "max_phase_deg", float(np.max(np.abs(phase))))
+
+    @property
+    def order(self) -> int:
+        """Number of states (poles)."""
+        return len(self.poles)
+
+    def errors(self, w) -> tuple[np.ndarray, np.ndarray]:
+        """Magnitude error (dB) and phase error (deg) against the exact target at w (rad/s)."""
+        ratio = self.freqresp(w) / self.target.freqresp(w)
+        return 20.0 * np.log10(np.abs(ratio)), np.degrees(np.angle(ratio))
+
+
 @dataclass(frozen=True)
-class RationalApprox:
+class RationalApprox(_BandApprox):
     """A real-rooted rational approximation H = gain * prod(x - zeros) / prod(x - poles).
 
     ``x`` is s (continuous, ``ts is None``) or z (discrete, sample time ``ts`` s).
@@ -98,14 +120,7 @@ class RationalApprox:
                 object.__setattr__(self, "one_minus_zeros", 1.0 - self.zeros)
             if self.one_minus_poles is None:
                 object.__setattr__(self, "one_minus_poles", 1.0 - self.poles)
-        mag, phase = self.errors(_band_grid(self.w_low, self.w_high))
-        object.__setattr__(self, "max_mag_db", float(np.max(np.abs(mag))))
-        object.__setattr__(self, "max_phase_deg", float(np.max(np.abs(phase))))
-
-    @property
-    def order(self) -> int:
-        """Number of states (poles)."""
-        return len(self.poles)
+        self._measure_band()
 
     def freqresp(self, w) -> np.ndarray:
         """H at s = jw (continuous) or z = e^{jw ts} (discrete), w in rad/s; root by root."""
@@ -128,11 +143,6 @@ class RationalApprox:
         for c in self.one_minus_poles:
             h = h / (d + c * zi)
         return h
-
-    def errors(self, w) -> tuple[np.ndarray, np.ndarray]:
-        """Magnitude error (dB) and phase error (deg) against the exact target at w (rad/s)."""
-        ratio = self.freqresp(w) / self.target.freqresp(w)
-        return 20.0 * np.log10(np.abs(ratio)), np.degrees(np.angle(ratio))
 
     def sos(self) -> np.ndarray:
         """Second-order sections, scipy layout ``[b0, b1, b2, 1, a1, a2]`` per row.
@@ -513,7 +523,7 @@ def tustin(
 
 
 @dataclass(frozen=True)
-class PoleResidueApprox:
+class PoleResidueApprox(_BandApprox):
     """H(s) ~ d + sum_i residues[i] / (s - poles[i]): a rational approximation of a
     whole FO system with complex-conjugate pairs allowed; realised as a real
     block-diagonal state space (one 1x1 block per real pole, one 2x2 block per
@@ -531,21 +541,11 @@ class PoleResidueApprox:
     max_phase_deg: float = field(init=False)
 
     def __post_init__(self):
-        mag, phase = self.errors(_band_grid(self.w_low, self.w_high))
-        object.__setattr__(self, "max_mag_db", float(np.max(np.abs(mag))))
-        object.__setattr__(self, "max_phase_deg", float(np.max(np.abs(phase))))
-
-    @property
-    def order(self) -> int:
-        return len(self.poles)
+        self._measure_band()
 
     def freqresp(self, w) -> np.ndarray:
         s = 1j * np.asarray(w, dtype=float)
         return self.d + np.sum(self.residues[None, :] / (s[:, None] - self.poles[None, :]), axis=1)
-
-    def errors(self, w) -> tuple[np.ndarray, np.ndarray]:
-        ratio = self.freqresp(w) / self.target.freqresp(w)
-        return 20.0 * np.log10(np.abs(ratio)), np.degrees(np.angle(ratio))
 
     def statespace(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Real (A, B, C, D), A block diagonal: [[sigma, omega], [-omega, sigma]] per pair."""
