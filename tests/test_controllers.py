@@ -40,10 +40,12 @@ def test_shipped_controllers_have_the_papers_gains():
 
 
 def test_expression_equals_the_shipped_fopid():
+    # the same operators; the shipped file also matches its loop to H_FO, one gain trim
     a = load_controller("7.609+29.365*s^-0.011+0.799*s^1.134")
     b = load_controller("fopid")
     w = np.logspace(-1, 2.5, 20)
-    assert np.allclose(a.discrete_freqresp(w), b.discrete_freqresp(w), rtol=1e-12)
+    assert 0.99 < b.loop_match.gain < 1.0
+    assert np.allclose(b.loop_match.gain * a.discrete_freqresp(w), b.discrete_freqresp(w), rtol=1e-12)
 
 
 def test_fopid_discrete_response_matches_the_ideal_in_band():
@@ -91,7 +93,7 @@ def test_update_equals_scipy_filtering_of_the_same_sections(spec):
         y = d.gain * y
         if d.integrator:
             y = sig.lfilter([d.ts / 2, d.ts / 2], [1.0, -1.0], y)  # trapezoidal integral
-        ref = ref + k * y
+        ref = ref + c.gain_trim * k * y  # kp carries the trim already
     assert np.max(np.abs(u - ref)) <= 1e-9 * np.max(np.abs(ref))
 
 
@@ -268,9 +270,10 @@ def _sampled_unit_step(ctrl, plant_step):
 def test_sampled_loop_follows_the_ideal_loop():
     """FO plant H_FO, unit step, [0, 1.4] s: the sampled FOPID loop against the
     ideal continuous loop (both from the exact-grade time responses of
-    pservo.fractional.timeresp). Measured gap 0.0203 at 1 ms (the issue's goal
-    is 0.02), 0.0101 at 0.5 ms: first order in ts, the hold's half-sample lag,
-    not the controller's discretisation (widening its band makes it larger)."""
+    pservo.fractional.timeresp), the plain fit without the loop trim
+    (test_redesign.py has the trimmed one). Measured gap 0.0203 at 1 ms,
+    0.0101 at 0.5 ms: first order in ts, the hold's half-sample lag, not the
+    controller's discretisation (widening its band makes it larger)."""
     timeresp = pytest.importorskip("pservo.fractional.timeresp")
     from pservo.fractional import parse
 
@@ -279,7 +282,8 @@ def test_sampled_loop_follows_the_ideal_loop():
     for ts in (1e-3, 5e-4):
         t = np.arange(int(round(1.4 / ts)) + 1) * ts
         c = load_controller("fopid", ts=ts)
-        c = SumOfPowersController(c.params.replace(**WIDE))
+        plain = c.params.implementation.operators_only()
+        c = SumOfPowersController(c.params.replace(implementation=plain, **WIDE))
         step = np.asarray(timeresp.step_response(plant, t), dtype=float)
         ideal = np.asarray(timeresp.step_response((c.ideal_tf() * plant).feedback(), t), dtype=float)
         gaps[ts] = np.max(np.abs(_sampled_unit_step(c, step) - ideal))

@@ -13,8 +13,10 @@ valve centre, default -5..+5: the whole valve range), ``derivative_on``
 ``description``, and ``[implementation]``: ``method``, ``w_low``, ``w_high``
 (rad/s), ``order`` (states per fractional operator; for ``fit`` at most,
 fewer where ``tolerance_db`` / ``tolerance_deg`` are already met), ``derivative_filter``
-(rad/s, 0 = none), ``high_gain_cap`` (fit method) and ``memory`` (samples,
-Grunwald-Letnikov). See :mod:`pservo.controllers.realise` for the methods and
+(rad/s, 0 = none), ``high_gain_cap`` (fit method), ``memory`` (samples,
+Grunwald-Letnikov) and, to match the sampled loop to a known plant
+(:mod:`pservo.controllers.redesign`), ``loop_plant`` (an expression),
+``loop_tolerance_db`` and ``loop_t_end`` (s). See :mod:`pservo.controllers.realise` for the methods and
 the defaults, chosen by measurement.
 """
 
@@ -30,6 +32,12 @@ from pservo.fractional import FOTF
 DEFAULT_TS = 1e-3  #: s
 DEFAULT_U_MIN = -5.0  #: V relative to centre (valve 0 V)
 DEFAULT_U_MAX = 5.0  #: V relative to centre (valve 10 V)
+
+#: [implementation] keys that are real numbers.
+FLOAT_KEYS = (
+    "w_low", "w_high", "derivative_filter", "high_gain_cap", "tolerance_db", "tolerance_deg",
+    "loop_tolerance_db", "loop_t_end",
+)
 
 #: Implementation methods of fractional operators (see realise.py).
 METHODS = ("fit", "oustaloup", "refined-oustaloup", "grunwald-letnikov")
@@ -51,6 +59,16 @@ class Implementation:
     derivative_filter: float = 0.0  #: rad/s, first-order roll-off of derivative terms; 0 = none
     high_gain_cap: float = 4.0  #: fit: max |H| / |(jw)^a| above the band, up to Nyquist
     memory: int = 1000  #: Grunwald-Letnikov: samples of memory (0 = full, growing: bench only)
+    loop_plant: str = ""  #: the plant the implementation is matched to (redesign.py); "" = none
+    loop_tolerance_db: float = 0.05  #: redesign: max |20 log |C(z)/C(jw)|| on the band, trim included
+    loop_t_end: float = 1.4  #: redesign: s, the window of the step responses compared
+
+    def operators_only(self) -> "Implementation":
+        """This implementation without its loop redesign (what the operator designs depend on)."""
+        defaults = Implementation()
+        return replace(
+            self, loop_plant="", loop_tolerance_db=defaults.loop_tolerance_db, loop_t_end=defaults.loop_t_end
+        )
 
     def check(self, ts: float, kind: str) -> None:
         allowed = PID_METHODS if kind == "pid" else METHODS
@@ -58,12 +76,27 @@ class Implementation:
             raise BadInput(
                 f"unknown implementation method {self.method!r} for a {kind} controller (known: {', '.join(allowed)})"
             )
-        for name in ("w_low", "w_high", "derivative_filter", "high_gain_cap", "tolerance_db", "tolerance_deg"):
+        for name in FLOAT_KEYS:
             value = getattr(self, name)
             if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
                 raise BadInput(f"implementation {name} must be a finite number, got {value!r}")
         if self.tolerance_db < 0 or self.tolerance_deg < 0:
             raise BadInput("implementation tolerances must be >= 0 (0: always use order states)")
+        if not isinstance(self.loop_plant, str):
+            raise BadInput(f"implementation loop_plant must be a transfer function in quotes, got {self.loop_plant!r}")
+        if self.loop_plant:
+            if self.loop_tolerance_db < 0:
+                raise BadInput(f"implementation loop_tolerance_db must be >= 0, got {self.loop_tolerance_db}")
+            if self.loop_t_end <= 0:
+                raise BadInput(f"implementation loop_t_end must be > 0 s, got {self.loop_t_end}")
+            from pservo.controllers.redesign import MAX_SAMPLES, parse_plant
+
+            parse_plant(self.loop_plant)
+            if self.loop_t_end / ts + 1 > MAX_SAMPLES:
+                raise BadInput(
+                    f"implementation loop_t_end = {self.loop_t_end:g} s is more than {MAX_SAMPLES} samples "
+                    f"at ts = {ts:g} s: shorten it"
+                )
         if self.method != "tustin":
             if not (0 < self.w_low < self.w_high):
                 raise BadInput(f"implementation band must satisfy 0 < w_low < w_high, got [{self.w_low}, {self.w_high}] rad/s")
@@ -156,6 +189,8 @@ class ControllerParams:
             raise BadInput(f"output limits must satisfy u_min < u_max, got [{self.u_min}, {self.u_max}] V")
         if self.derivative_on not in ("error", "measurement"):
             raise BadInput(f"derivative_on must be 'error' or 'measurement', got {self.derivative_on!r}")
+        if self.implementation.loop_plant and self.derivative_on != "error":
+            raise BadInput("implementation loop_plant (the loop redesign) needs derivative_on = \"error\"")
         self.implementation.check(self.ts, self.type)
 
     # files ------------------------------------------------------------------
@@ -170,7 +205,11 @@ class ControllerParams:
             if self.type == "fopid":
                 data.update(lam=float(self.lam), mu=float(self.mu))
         data.update(ts=float(self.ts), u_min=float(self.u_min), u_max=float(self.u_max), derivative_on=self.derivative_on)
-        data["implementation"] = asdict(self.implementation)
+        impl = asdict(self.implementation)
+        if not impl["loop_plant"]:  # no loop redesign: its settings mean nothing
+            for key in ("loop_plant", "loop_tolerance_db", "loop_t_end"):
+                del impl[key]
+        data["implementation"] = impl
         return data
 
     @classmethod
@@ -194,7 +233,7 @@ class ControllerParams:
         if bad:
             raise BadInput(f"{source}: unknown [implementation] key(s) {', '.join(bad)}")
         impl_values = dict(impl_data)
-        for name in ("w_low", "w_high", "derivative_filter", "high_gain_cap", "tolerance_db", "tolerance_deg"):
+        for name in FLOAT_KEYS:
             if isinstance(impl_values.get(name), int) and not isinstance(impl_values.get(name), bool):
                 impl_values[name] = float(impl_values[name])
         impl = replace(base_impl, **impl_values)

@@ -52,7 +52,8 @@ class SumOfPowersController(Controller):
         self.u_min = float(params.u_min)
         self.u_max = float(params.u_max)
         terms = params.power_terms()
-        self.kp = math.fsum(k for k, a in terms if a == 0.0)
+        self._kp0 = math.fsum(k for k, a in terms if a == 0.0)
+        self.kp = self._kp0  #: times the redesign's trim once built
         self._int_terms = [(k, a) for k, a in terms if a < 0]
         self._der_terms = [(k, a) for k, a in terms if a > 0]
         self._on_measurement = params.derivative_on == "measurement"
@@ -60,12 +61,25 @@ class SumOfPowersController(Controller):
         self._ders: list[OperatorState] | None = None
         self._pending: tuple[float, float] | None = None
         self._i_out = 0.0
+        self._trim = 1.0
+        self.loop_match = None  #: the redesign (LoopMatch) once built, if the implementation names a plant
+        if params.implementation.loop_plant:
+            self._build()  # the redesign takes ~0.1 s and may refuse the plant: now, not in the loop
 
     # design (lazy) ----------------------------------------------------------
     def _build(self) -> None:
         impl = self.params.implementation
-        self._ints = [OperatorState(design_operator(a, self.ts, impl), k) for k, a in self._int_terms]
-        self._ders = [OperatorState(design_operator(a, self.ts, impl), k) for k, a in self._der_terms]
+        g = 1.0
+        if impl.loop_plant:  # digital redesign against the plant: one gain trim (redesign.py)
+            from pservo.controllers.redesign import loop_match
+
+            self.loop_match = loop_match(self.params)
+            g = self.loop_match.gain
+        self._trim = g
+        self.kp = self._kp0 * g
+        ops = impl.operators_only()
+        self._ints = [OperatorState(design_operator(a, self.ts, ops), k * g) for k, a in self._int_terms]
+        self._ders = [OperatorState(design_operator(a, self.ts, ops), k * g) for k, a in self._der_terms]
         self._d_plan = [self._plan(op) for op in self._ders]
         self._i_plan = [self._plan(op) for op in self._ints]
 
@@ -75,6 +89,13 @@ class SumOfPowersController(Controller):
         if op.design.kind == "gl":
             return (op, None, None, None, None, None, None)
         return (None, op.v, op.r, op.c, range(op.n), op.k, op.half_ts)
+
+    @property
+    def gain_trim(self) -> float:
+        """The factor on every term from the loop redesign (1 without ``loop_plant``)."""
+        if self._ints is None:
+            self._build()
+        return self._trim
 
     @property
     def operators(self) -> list[OperatorState]:
@@ -181,6 +202,8 @@ class SumOfPowersController(Controller):
         data["expression"] = str(self.ideal_tf())
         data["states"] = sum(op.design.states for op in self.operators)
         errors = [op.design.approx for op in self.operators if op.design.approx is not None]
+        if self.loop_match is not None:
+            data["loop_match"] = self.loop_match.to_dict()
         if errors:
             data["operator_max_mag_db"] = max(x.max_mag_db for x in errors)
             data["operator_max_phase_deg"] = max(x.max_phase_deg for x in errors)
@@ -194,9 +217,10 @@ class SumOfPowersController(Controller):
     def discrete_freqresp(self, w) -> np.ndarray:
         """Response of the implemented filter at z = e^{jw ts} (from the error; w in rad/s)."""
         w = np.asarray(w, dtype=float)
+        ops = self.operators  # built: kp and every op.k carry the trim
         h = np.full(w.shape, self.kp, dtype=complex)
-        for (k, _), op in zip(self._int_terms + self._der_terms, self.operators):
-            h = h + k * op.design.freqresp(w)
+        for (k, _), op in zip(self._int_terms + self._der_terms, ops):
+            h = h + self._trim * k * op.design.freqresp(w)
         return h
 
     def __repr__(self) -> str:
