@@ -219,13 +219,16 @@ def operator_ss(design) -> DiscreteSS:
 def controller_ss(params) -> tuple[float, DiscreteSS, DiscreteSS]:
     """(kp, I, D) of a controller (pservo.controllers.ControllerParams): the
     integral terms (negative orders) and the derivative terms (positive orders),
-    gains folded in, each as one discrete state space, exactly as the real-time
-    controller designs them (pservo.controllers.realise.design_operator)."""
+    gains (and the loop redesign's trim) folded in, each as one discrete state
+    space, exactly as the real-time controller designs them
+    (pservo.controllers.realise.design_operator)."""
     from pservo.controllers.realise import design_operator
+    from pservo.controllers.redesign import gain_trim
 
-    terms = params.power_terms()
+    g = gain_trim(params)
+    terms = [(g * k, a) for k, a in params.power_terms()]
     kp = math.fsum(k for k, a in terms if a == 0.0)
-    impl = params.implementation
+    impl = params.implementation.operators_only()
     ints = [(k, operator_ss(design_operator(a, params.ts, impl))) for k, a in terms if a < 0]
     ders = [(k, operator_ss(design_operator(a, params.ts, impl))) for k, a in terms if a > 0]
     return kp, (_parallel(ints) if ints else _EMPTY), (_parallel(ders) if ders else _EMPTY)

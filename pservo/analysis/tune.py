@@ -122,14 +122,10 @@ def search_implementation(controller: str):
 
 def controller_freqresp(params, w) -> np.ndarray:
     """The discrete controller's frequency response at z = e^{jw ts} (w in rad/s),
-    term by term from its operator designs (pservo.controllers.realise)."""
-    from pservo.controllers.realise import design_operator
+    the real-time controller's own (its operator designs are cached: cheap per call)."""
+    from pservo.controllers import SumOfPowersController
 
-    w = np.asarray(w, dtype=float)
-    h = np.zeros(w.shape, dtype=complex)
-    for k, a in params.power_terms():
-        h += k if a == 0.0 else k * design_operator(a, params.ts, params.implementation).freqresp(w)
-    return h
+    return SumOfPowersController(params).discrete_freqresp(w)
 
 
 def _ms_grid(plant: FOTF, ts: float, points: int = 400):
