@@ -18,7 +18,9 @@ histories, are preloaded rather than run, to keep the bench short).
 
 In the loop: the sampled loop with the FO plant H_FO (exact ZOH from the
 plant's step response, pservo.fractional.timeresp) against the ideal
-continuous loop, unit step, over [0, 1.4] s; goal gap <= 0.02.
+continuous loop, unit step, over [0, 1.4] s; goal gap <= 0.02. The shipped
+fopid is matched to H_FO (``loop_plant``, pservo.controllers.redesign: one
+gain trim within 0.05 dB); "plain fit" is the same without the trim.
 """
 
 from __future__ import annotations
@@ -62,7 +64,7 @@ def accuracy_table() -> None:
     w = np.logspace(-1, math.log10(300.0), 1000)
     print("Accuracy of the discrete FOPID at ts = 1 ms, 0.1..300 rad/s (goal 0.1 dB, 0.5 deg)")
     print(
-        f"{'implementation':38s} {'states':>6s} {'max dB':>8s} {'max deg':>8s} {'Nyquist gain':>12s} "
+        f"{'implementation':44s} {'states':>6s} {'max dB':>8s} {'max deg':>8s} {'Nyquist gain':>12s} "
         f"{'noise V rms':>11s} {'design s':>9s}"
     )
     w_all = np.linspace(1e-3, math.pi / TS, 20001)
@@ -79,11 +81,17 @@ def accuracy_table() -> None:
         nyq = abs(c.discrete_freqresp(wn)[0]) / abs(ideal(wn)[0])
         noise = math.sqrt(np.mean(np.abs(c.discrete_freqresp(w_all)) ** 2)) * 1e-5
         states = c.describe()["states"] if impl.memory != 0 else "grows"
-        print(f"{label:38s} {states!s:>6s} {mag:8.4f} {ph:8.3f} {nyq:12.2f} {noise:11.3f} {t_design:9.3f}")
+        print(f"{label:44s} {states!s:>6s} {mag:8.4f} {ph:8.3f} {nyq:12.2f} {noise:11.3f} {t_design:9.3f}")
+    c = load_controller("fopid")
+    ratio = c.discrete_freqresp(w) / ideal(w)
+    print(
+        f"{'shipped fopid (fit + loop trim ' + format(c.loop_match.gain_db, '.3f') + ' dB)':44s} {c.describe()['states']:>6d} "
+        f"{np.max(np.abs(20 * np.log10(np.abs(ratio)))):8.4f} {np.max(np.abs(np.degrees(np.angle(ratio)))):8.3f}"
+    )
     c = load_controller("pid")
     ratio = c.discrete_freqresp(w) / (6.786 + 0.07022 / (1j * w) + 0.0216 * 1j * w)
     print(
-        f"{'pid (tustin, filter 1000 rad/s)':38s} {c.describe()['states']:>6d} "
+        f"{'pid (tustin, filter 1000 rad/s)':44s} {c.describe()['states']:>6d} "
         f"{np.max(np.abs(20 * np.log10(np.abs(ratio)))):8.4f} {np.max(np.abs(np.degrees(np.angle(ratio)))):8.3f}"
     )
     print()
@@ -164,25 +172,26 @@ def loop_table() -> None:
 
     plant = parse("2.317/(s*(0.00208*s^1.717+0.02287*s^0.978+1))")
     print("In the loop: FO plant H_FO, unit step, [0, 1.4] s, no output limits (goal gap <= 0.02 at 1 ms)")
-    print(f"{'controller':38s} {'ts':>8s} {'max |y_sampled - y_ideal|':>26s} {'at t':>8s}")
-    for label, spec, ts in (
-        ("fopid (fit, default)", "fopid", 1e-3),
-        ("fopid (fit, default)", "fopid", 2e-3),
-        ("fopid (fit, default)", "fopid", 5e-4),
-        ("pid (tustin)", "pid", 1e-3),
-    ):
+    print(f"{'controller':44s} {'ts':>8s} {'max |y_sampled - y_ideal|':>26s} {'at t':>8s}")
+    rows = []
+    for ts in (1e-3, 2e-3, 5e-4):
+        rows += [("fopid (shipped: fit + loop trim)", "fopid", ts, True), ("fopid (plain fit)", "fopid", ts, False)]
+    for label, spec, ts, trim in rows + [("pid (tustin)", "pid", 1e-3, False)]:
         n = int(round(1.4 / ts)) + 1
         t = np.arange(n) * ts
         c = load_controller(spec, ts=ts)
-        c = SumOfPowersController(c.params.replace(u_min=-1e12, u_max=1e12))
+        impl = c.params.implementation if trim else c.params.implementation.operators_only()
+        c = SumOfPowersController(c.params.replace(u_min=-1e12, u_max=1e12, implementation=impl))
+        if trim:
+            label = f"{label[:-1]} {c.loop_match.gain_db:.3f} dB)"
         try:
             plant_step = np.asarray(step_response(plant, t), dtype=float)
             y_ideal = np.asarray(step_response((c.ideal_tf() * plant).feedback(), t), dtype=float)
         except Exception as exc:  # report, do not hide: the ideal loop could not be computed
-            print(f"{label:38s} {ts:8.0e} {'n/a: ' + str(exc)[:60]:>26s}")
+            print(f"{label:44s} {ts:8.0e} {'n/a: ' + str(exc)[:60]:>26s}")
             continue
         gap = np.abs(sampled_step(c, plant_step) - y_ideal)
-        print(f"{label:38s} {ts:8.0e} {gap.max():26.4f} {t[gap.argmax()]:8.3f}")
+        print(f"{label:44s} {ts:8.0e} {gap.max():26.4f} {t[gap.argmax()]:8.3f}")
     print()
 
 

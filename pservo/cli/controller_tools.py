@@ -35,6 +35,7 @@ def export_controller(app: AppContext, controller: str, fmt: str, out_dir: Path,
     desc = ctrl.describe()
     app.err.print(
         f"{ctrl.ideal_tf()} at ts = {ctrl.ts:g} s, {desc['states']} states, {precision}"
+        + (f", loop trim {ctrl.loop_match.gain_db:+.3f} dB (matched to {ctrl.loop_match.plant})" if ctrl.loop_match else "")
     )
     for path in paths:
         app.out.print(str(path))

@@ -176,6 +176,12 @@ def bode_cmd(app: AppContext, system_spec: str, w_min: float, w_max: float, poin
         impl = (20 * np.log10(np.abs(h_impl)), np.degrees(np.unwrap(np.angle(h_impl))))
         if w_max > math.pi / ts:
             app.err.print(f"[yellow]note:[/] --w-max is above the Nyquist frequency pi/ts = {math.pi / ts:.6g} rad/s")
+        if ctrl.loop_match is not None:
+            m = ctrl.loop_match
+            app.err.print(
+                f"implementation matched to the loop with {m.plant}: gain trim {m.gain_db:+.3f} dB, "
+                f"step gap to the ideal loop {m.gap_max_before:.4f} -> {m.gap_max_after:.4f}"
+            )
     elif _is_controller_spec(system_spec):
         tf = _controller_tf(system_spec)
     else:
