@@ -27,6 +27,9 @@ untouched), so that the runner stops the run instead of commanding NaN.
 Cost: construction is cheap (parameters only); the operator coefficients are
 designed on first use and cached per (order, ts, implementation), so changing
 gains never redesigns. ``update`` costs a fixed number of float operations.
+A controller whose implementation names ``loop_plant`` is built at once: the
+loop redesign (:mod:`pservo.controllers.redesign`, one gain trim on every
+term, about 0.1 s, cached) may refuse the plant, and must not run in the loop.
 """
 
 from __future__ import annotations
