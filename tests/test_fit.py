@@ -189,3 +189,153 @@ def test_an_unstable_fitted_model_is_refused():
     with pytest.raises(RunFailed, match="right half plane"):
         check_stable(result("fo", K=2.0, T1=1e-3, q1=2.0, T2=-0.03, q2=1.0))
     check_stable(result("fo", K=2.317, T1=0.00208, q1=1.717, T2=0.02287, q2=0.978))  # the paper's H_FO
+
+
+# ---------------------------------------------------------------------------
+# absurd records: refused, never a model file (QA: 1e200 in a position wrote one)
+# ---------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def step_run(tmp_path_factory):
+    """A step identification on the default simulator (the QA reproduction's run)."""
+    from pservo.runner import run_identify
+
+    tmp = tmp_path_factory.mktemp("step")
+    result = run_identify("step", runs_dir=tmp, seed=3)
+    assert result.ok, result.reason
+    return result.path
+
+
+def _altered(src, dst, **samples):
+    """A copy of run ``src`` with signals[name][index] = value for name=(index, value)."""
+    import shutil
+
+    import h5py
+
+    shutil.copy(src, dst)
+    with h5py.File(dst, "a") as f:
+        for name, (index, value) in samples.items():
+            f["signals"][name][index] = value
+    return dst
+
+
+def _without_ranges(path):
+    """Drop the rig and device descriptions: the record then says nothing of its signals' ranges."""
+    import h5py
+
+    with h5py.File(path, "a") as f:
+        for key in ("rig", "device"):
+            del f.attrs[key]
+    return path
+
+
+def _run_for(method, step_run, fo_dft_run):
+    return step_run if method == "tf3" else fo_dft_run
+
+
+@pytest.mark.parametrize("method", ["tf3", "int", "fo"])
+@pytest.mark.parametrize("value", [1e200, 1e20, 0.9])
+def test_a_position_outside_the_soft_limits_is_bad_input_naming_the_sample(method, value, step_run, fo_dft_run,
+                                                                           tmp_path):
+    import warnings
+
+    from pservo.analysis.fit import fit_run_file
+
+    run = _altered(_run_for(method, step_run, fo_dft_run), tmp_path / "it.h5", position=(5000, value))
+    out = tmp_path / "m.toml"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a numpy/scipy RuntimeWarning would fail the test
+        with pytest.raises(BadInput, match=r"signals/position\[5000\] = .* outside the rig's soft limits 0.05..0.55 m"):
+            fit_run_file(run, method, out)
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("method", ["int", "fo"])
+def test_a_valve_sample_outside_the_valve_range_is_bad_input(method, fo_dft_run, tmp_path):
+    from pservo.analysis.fit import fit_run_file
+
+    run = _altered(fo_dft_run, tmp_path / "it.h5", valve=(5000, 1e200))
+    out = tmp_path / "m.toml"
+    with pytest.raises(BadInput, match=r"signals/valve\[5000\] = 1e\+200 V is outside the valve range 0..10 V"):
+        fit_run_file(run, method, out)
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("method", ["tf3", "int", "fo"])
+def test_a_nan_sample_is_bad_input_naming_it(method, step_run, fo_dft_run, tmp_path):
+    from pservo.analysis.fit import fit_run_file
+
+    run = _altered(_run_for(method, step_run, fo_dft_run), tmp_path / "it.h5", position=(5000, np.nan))
+    out = tmp_path / "m.toml"
+    with pytest.raises(BadInput, match=r"signals/position\[5000\] = nan is not finite"):
+        fit_run_file(run, method, out)
+    assert not out.exists()
+
+
+def test_samples_outside_the_analysed_window_are_not_judged(step_run, tmp_path):
+    from pservo.analysis.fit import fit_run_file
+
+    run = _altered(step_run, tmp_path / "it.h5", position=(10, 1e200))  # in the approach, before the window
+    result, out = fit_run_file(run, "tf3", tmp_path / "m.toml")
+    assert out.exists() and result.fit_percent > 90
+
+
+@pytest.mark.parametrize("method", ["tf3", "int", "fo"])
+def test_a_fit_that_overflows_fails_without_a_model_file_or_warnings(method, step_run, fo_dft_run, tmp_path):
+    """Without recorded ranges the up-front check cannot judge 1e200: the fit's own guard must."""
+    import warnings
+
+    from pservo.analysis.fit import fit_run_file
+
+    run = _without_ranges(_altered(_run_for(method, step_run, fo_dft_run), tmp_path / "it.h5",
+                                   position=(5000, 1e200)))
+    out = tmp_path / "m.toml"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(RunFailed, match="fit failed") as info:
+            fit_run_file(run, method, out)
+    assert "\n" not in str(info.value)
+    assert not out.exists()
+
+
+def test_tf3_refuses_a_solution_that_never_left_its_start(step_run):
+    """1e20 m in one sample: finite J, but the optimiser stays on its starting guess (K=1, Tw=0.02, zeta=0.7)."""
+    from pservo.store.runfile import open_run
+
+    rec = open_run(step_run)
+    i0, i1 = rec.test_window
+    r, y = rec.signals["reference"][i0:i1], rec.signals["position"][i0:i1].copy()
+    y[3750] = 1e20
+    with pytest.raises(RunFailed, match="did not move from its start"):
+        fit_tf3(r, y, rec.ts)
+
+
+def test_non_finite_results_are_never_accepted():
+    from pservo.analysis.fit import FitResult, _check_result
+
+    good = dict(K=1.0, Tw=0.04, zeta=0.5, Tp=0.09)
+    sig = {k: 0.01 for k in good}
+    _check_result(FitResult("tf3", "1/s", good, sig, 0.3, 95.0, 100))
+    for J, fit, params, sigmas, what in (
+        (np.inf, 95.0, good, sig, "J = inf"),
+        (0.3, np.nan, good, sig, "fit % = nan"),
+        (0.3, 95.0, {**good, "K": np.nan}, sig, "K = nan"),
+        (0.3, 95.0, good, {**sig, "Tp": np.inf}, r"sigma\(Tp\) = inf"),
+    ):
+        with pytest.raises(RunFailed, match=what):
+            _check_result(FitResult("tf3", "1/s", params, sigmas, J, fit, 100))
+
+
+def test_cli_fit_of_an_absurd_position_is_one_line_exit_2_and_no_file(step_run, tmp_path):
+    from click.testing import CliRunner
+
+    from pservo.cli.main import cli
+
+    run = _altered(step_run, tmp_path / "it.h5", position=(5000, 1e200))
+    out = tmp_path / "m.toml"
+    res = CliRunner().invoke(cli, ["fit", str(run), "--model", "tf3", "-o", str(out)])
+    assert res.exit_code == 2
+    assert res.output.count("\n") == 1 and "signals/position[5000]" in res.output
+    assert "Warning" not in res.output
+    assert not out.exists()

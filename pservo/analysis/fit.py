@@ -23,11 +23,20 @@ linearisation; Seber and Wild, *Nonlinear Regression*, Wiley 1989, sec. 2.1).
 They are as good as the residuals are white; treat them as a scale.
 
 Fit % is MATLAB's ``compare``: 100 (1 - ||y - yhat|| / ||y - mean(y)||).
+
+Guards: a record's analysed samples must be finite and, for a run file, inside
+the rig's range as the run recorded it (BadInput, naming the sample); a fit
+whose optimum is not finite (J, fit %, a parameter or its sigma), that did not
+converge or did not move from its start is refused (RunFailed): no model file
+is written from it. Floating-point warnings of the optimiser are silenced (the
+result is checked instead).
 """
 
 from __future__ import annotations
 
+import functools
 import math
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -87,6 +96,57 @@ def _uncertainties(jac: np.ndarray, residuals: np.ndarray) -> np.ndarray:
     return np.sqrt(np.clip(np.diag(cov), 0.0, None))
 
 
+def _quiet(fn):
+    """Run a fit with numpy's floating-point warnings off: absurd records overflow
+    inside scipy; :func:`_check_result` refuses what comes out instead."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            return fn(*args, **kwargs)
+
+    return wrapper
+
+
+def _cost(sol) -> float:
+    """The solution's cost, +inf when not finite (so that NaN never wins a comparison)."""
+    return float(sol.cost) if np.isfinite(sol.cost) else math.inf
+
+
+def _least_squares(fit: str, residuals, x0: np.ndarray, **kwargs):
+    """scipy least_squares for the ``fit`` (tf3, int, fo); its refusal of a
+    non-finite start is the fit's failure (RunFailed)."""
+    try:
+        return optimize.least_squares(residuals, x0, **kwargs)
+    except ValueError as exc:
+        if isinstance(exc, BadInput):
+            raise
+        raise RunFailed(f"the {fit} fit failed: {exc}; are the record's values physical?") from None
+
+
+def _check_solution(method: str, sol, x0: np.ndarray) -> None:
+    """RunFailed unless least_squares converged (status >= 1), to a finite cost, away from its start ``x0``."""
+    if not (np.isfinite(sol.cost) and np.all(np.isfinite(sol.x)) and np.all(np.isfinite(sol.fun))):
+        raise RunFailed(f"the {method} fit failed: the residuals are not finite (cost {sol.cost:g}); "
+                        "are the record's values physical?")
+    if sol.status < 1:
+        raise RunFailed(f"the {method} fit failed: the optimiser did not converge in {sol.nfev} evaluations "
+                        f"({sol.message})")
+    if np.array_equal(sol.x, x0):
+        raise RunFailed(f"the {method} fit failed: the optimiser did not move from its start")
+
+
+def _check_result(result: FitResult) -> None:
+    """RunFailed if J, fit % or any parameter or its sigma is not finite: never written to a model file."""
+    values = {"J": result.J, "fit %": result.fit_percent, **result.parameters,
+              **{f"sigma({n})": v for n, v in result.uncertainties.items()}}
+    bad = [f"{name} = {value}" for name, value in values.items() if not math.isfinite(value)]
+    if bad:
+        raise RunFailed(f"the {result.method} fit failed: {', '.join(bad)} not finite; "
+                        "are the record's values physical?")
+
+
 # ---------------------------------------------------------------------------
 # tf3: step identification
 # ---------------------------------------------------------------------------
@@ -107,6 +167,7 @@ def _tf3_response(p: np.ndarray, r: np.ndarray, ts: float, y0: float) -> np.ndar
     return y0 + signal.lfilter(np.ravel(numd), dend, r - r[0])
 
 
+@_quiet
 def fit_tf3(reference: np.ndarray, position: np.ndarray, ts: float) -> FitResult:
     """Fit G(s) = K / ((1 + 2 zeta Tw s + (Tw s)^2)(1 + Tp s)) to a step record.
 
@@ -129,19 +190,20 @@ def fit_tf3(reference: np.ndarray, position: np.ndarray, ts: float) -> FitResult
 
     # A small grid of starts guards against local minima: a few steps from
     # each, then the best one to convergence.
-    best = None
+    best, start = None, None
     for Tw in (0.02, 0.05, 0.1):
         for Tp in (0.02, 0.08):
             x0 = np.array([1.0, Tw, 0.7, Tp])
-            sol = optimize.least_squares(residuals, x0, bounds=(_TF3_LOWER, _TF3_UPPER), x_scale="jac", max_nfev=15)
-            if best is None or sol.cost < best.cost:
-                best = sol
-    best = optimize.least_squares(residuals, best.x, bounds=(_TF3_LOWER, _TF3_UPPER), x_scale="jac", max_nfev=400)
+            sol = _least_squares("tf3", residuals, x0, bounds=(_TF3_LOWER, _TF3_UPPER), x_scale="jac", max_nfev=15)
+            if best is None or _cost(sol) < _cost(best):
+                best, start = sol, x0
+    best = _least_squares("tf3", residuals, best.x, bounds=(_TF3_LOWER, _TF3_UPPER), x_scale="jac", max_nfev=400)
+    _check_solution("tf3", best, start)  # the polish may stop at once: "moved" counts from the grid start
     p = best.x
     yhat = _tf3_response(p, r, ts, y0)
     sig = _uncertainties(best.jac, best.fun)
     K, Tw, zeta, Tp = (float(v) for v in p)
-    return FitResult(
+    result = FitResult(
         method="tf3",
         expression=tf3_expression(K, Tw, zeta, Tp),
         parameters=dict(zip(TF3_NAMES, (K, Tw, zeta, Tp))),
@@ -151,6 +213,8 @@ def fit_tf3(reference: np.ndarray, position: np.ndarray, ts: float) -> FitResult
         n_points=len(y),
         extra={"yhat": yhat},
     )
+    _check_result(result)
+    return result
 
 
 # ---------------------------------------------------------------------------
@@ -201,7 +265,7 @@ def levy_int_start(h: Harmonics) -> np.ndarray:
     return sol
 
 
-def _fit_frequency(h: Harmonics, ts: float, model, x0s, lower, upper):
+def _fit_frequency(method: str, h: Harmonics, ts: float, model, x0s, lower, upper):
     zoh = zoh_factor(h.w, ts)
     # Parameters are fitted in log scale (all positive) so that K ~ 1 and T1 ~ 1e-3 are equally conditioned.
     log_lower, log_upper = np.log(lower), np.log(upper)
@@ -209,13 +273,18 @@ def _fit_frequency(h: Harmonics, ts: float, model, x0s, lower, upper):
     def residuals(z):
         return _stack(h.y - model(np.exp(z), h.w) * zoh * h.u)
 
-    best = None
+    best, start = None, None
     for x0 in x0s:
+        if not np.all(np.isfinite(x0)):  # a linear start (Levy) from overflowing data
+            continue
         z0 = np.clip(np.log(np.clip(x0, lower, upper)), log_lower + 1e-9, log_upper - 1e-9)
-        sol = optimize.least_squares(residuals, z0, bounds=(log_lower, log_upper), method="trf", max_nfev=2000,
-                                     xtol=1e-12, ftol=1e-12, gtol=1e-12)
-        if best is None or sol.cost < best.cost:
-            best = sol
+        sol = _least_squares(method, residuals, z0, bounds=(log_lower, log_upper), method="trf", max_nfev=2000,
+                             xtol=1e-12, ftol=1e-12, gtol=1e-12)
+        if best is None or _cost(sol) < _cost(best):
+            best, start = sol, z0
+    if best is None:
+        raise RunFailed(f"the {method} fit failed: no finite start; are the record's values physical?")
+    _check_solution(method, best, start)
     p = np.exp(best.x)
     # Uncertainties in the natural parameters: d/dp = d/dz / p.
     sig = _uncertainties(best.jac / p[None, :], best.fun)
@@ -236,22 +305,28 @@ def _frequency_result(method, names, expression, p, sig, J, h, u_record, y_recor
         n_points=len(h.k),
         extra={"yhat": yhat, "harmonics": h},
     )
+    _check_result(result)
     check_stable(result)
     return result
 
 
+@_quiet
 def fit_int(h: Harmonics, ts: float, u_record: np.ndarray, y_record: np.ndarray) -> FitResult:
     """Fit H(s) = K / (s (T1 s^2 + T2 s + 1)) to the harmonics (minimises J).
 
     ``u_record``, ``y_record``: the analysed whole periods (for the fit %)."""
     lower = np.array([1e-6, 1e-9, 1e-6])
     upper = np.array([1e4, 10.0, 10.0])
-    start = levy_int_start(h)
+    try:
+        start = levy_int_start(h)
+    except np.linalg.LinAlgError:  # overflowing data; the fixed start still runs (and is checked)
+        start = np.full(3, math.nan)
     x0s = [np.abs(start), np.array([1.0, 1e-3, 0.03])]
-    p, sig, J = _fit_frequency(h, ts, int_response, x0s, lower, upper)
+    p, sig, J = _fit_frequency("int", h, ts, int_response, x0s, lower, upper)
     return _frequency_result("int", INT_NAMES, int_expression(*p), p, sig, J, h, u_record, y_record, ts)
 
 
+@_quiet
 def fit_fo(
     h: Harmonics, ts: float, u_record: np.ndarray, y_record: np.ndarray, start: FitResult | None = None
 ) -> FitResult:
@@ -265,7 +340,7 @@ def fit_fo(
     lower = np.array([1e-6, 1e-9, Q1_BOUNDS[0], 1e-6, Q2_BOUNDS[0]])
     upper = np.array([1e4, 10.0, Q1_BOUNDS[1], 10.0, Q2_BOUNDS[1]])
     x0s = [np.array([K, T1, q1, T2, q2]) for q1, q2 in ((1.999, 0.999), (1.7, 0.95), (1.5, 0.9))]
-    p, sig, J = _fit_frequency(h, ts, fo_response, x0s, lower, upper)
+    p, sig, J = _fit_frequency("fo", h, ts, fo_response, x0s, lower, upper)
     return _frequency_result("fo", FO_NAMES, fo_expression(*p), p, sig, J, h, u_record, y_record, ts)
 
 
@@ -335,6 +410,55 @@ def check_record(record, kind: str | None = None) -> None:
         raise RunFailed(f"{record.path} is a {record.status} run{why}: not analysed")
 
 
+#: Slack on the recorded ranges, as a fraction of their span (the final sample,
+#: taken after the loop, is not checked; scaling round trips).
+RANGE_SLACK = 0.01
+
+
+def _ranges(record) -> dict:
+    """signal -> (low, high, unit, what): the range each analysed signal had to stay in during the run.
+
+    Position and reference: the rig's soft limits (the runner stops a run whose
+    position leaves them and refuses a reference outside them, so a complete
+    run's samples are inside); valve: the valve range (commands are clamped to
+    it). From the record's ``rig`` (or ``device``) description; a signal with
+    no recorded range is only checked for finiteness."""
+    out = {}
+    rig = record.attrs.get("rig")
+    limits = rig.get("limits") if isinstance(rig, dict) else None
+    if isinstance(limits, dict) and {"position_min_m", "position_max_m"} <= limits.keys():
+        lo, hi = float(limits["position_min_m"]), float(limits["position_max_m"])
+        for name in ("position", "reference"):
+            out[name] = (lo, hi, "m", "the rig's soft limits")
+    for key in ("rig", "device"):
+        desc = record.attrs.get(key)
+        valve = desc.get("valve") if isinstance(desc, dict) else None
+        if isinstance(valve, dict) and {"min_v", "max_v"} <= valve.keys():
+            out["valve"] = (float(valve["min_v"]), float(valve["max_v"]), "V", "the valve range")
+            break
+    return out
+
+
+def check_signals(record, names, i0: int, i1: int) -> None:
+    """BadInput naming the first analysed sample (``i0:i1`` of each signal in ``names``)
+    that is not finite or lies outside the range the run kept it in (:func:`_ranges`)."""
+    ranges = _ranges(record)
+    for name in names:
+        x = np.asarray(record.signals[name][i0:i1], dtype=float)
+        bad = np.flatnonzero(~np.isfinite(x))
+        if bad.size:
+            i = int(bad[0])
+            raise BadInput(f"{record.path}: signals/{name}[{i0 + i}] = {float(x[i])} is not finite")
+        if name in ranges and x.size:
+            lo, hi, unit, what = ranges[name]
+            slack = RANGE_SLACK * (hi - lo)
+            out = np.flatnonzero((x < lo - slack) | (x > hi + slack))
+            if out.size:
+                i = int(out[0])
+                raise BadInput(f"{record.path}: signals/{name}[{i0 + i}] = {x[i]:.6g} {unit} is outside "
+                               f"{what} {lo:g}..{hi:g} {unit} recorded with the run")
+
+
 def _window(record) -> tuple[int, int]:
     n = len(record.signals.get("t", ()))
     w = record.attrs.get("test_window_samples")
@@ -355,6 +479,7 @@ def dft_record(record):
     sig = record.signals
     if i1 > len(sig["t"]):
         raise BadInput(f"{record.path}: the record window ends at sample {i1}, the file holds {len(sig['t'])}")
+    check_signals(record, ("valve", "position"), i0, i1)
     u = sig["valve"][i0:i1] - valve_centre(record)
     y = sig["position"][i0:i1]
     h = odd_harmonics(u, y, ts, n_per)
@@ -369,6 +494,7 @@ def fit_run(record, method: str) -> FitResult:
     check_record(record, RUN_KIND[method])
     if method == "tf3":
         i0, i1 = _window(record)
+        check_signals(record, ("reference", "position"), i0, i1)
         sig = record.signals
         result = fit_tf3(sig["reference"][i0:i1], sig["position"][i0:i1], record.ts)
         result.extra.update(window=(i0, i1), t=sig["t"][i0:i1], reference=sig["reference"][i0:i1],
