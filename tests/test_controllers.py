@@ -201,29 +201,34 @@ def test_file_round_trip(tmp_path):
     assert np.allclose(back.discrete_freqresp(w), c.discrete_freqresp(w), rtol=1e-12)
 
 
+#: Complete files (every key their type requires), to change one thing in.
+FOPID_FILE = 'type = "fopid"\nkp = 1.0\nki = 0.0\nkd = 0.0\nlam = 1.0\nmu = 1.0\n'
+PID_FILE = 'type = "pid"\nkp = 1.0\nki = 0.0\nkd = 0.0\n'
+
+
 @pytest.mark.parametrize(
     "text, fragment",
     [
-        ('type = "fopid"\nkp = 1.0\nlam = 2.5\n', "lam"),
-        ('type = "fopid"\nkp = 1.0\nmu = 0.0\n', "mu"),
-        ('type = "fopid"\nkp = 1.0\nts = 0.0\n', "sample time"),
-        ('type = "fopid"\nkp = 1.0\n[implementation]\nw_high = 5000.0\n', "Nyquist"),
-        ('type = "fopid"\nkp = 1.0\n[implementation]\nmethod = "magic"\n', "magic"),
+        (FOPID_FILE.replace("lam = 1.0", "lam = 2.5"), "lam"),
+        (FOPID_FILE.replace("mu = 1.0", "mu = 0.0"), "mu"),
+        (FOPID_FILE + "ts = 0.0\n", "sample time"),
+        (FOPID_FILE + "[implementation]\nw_high = 5000.0\n", "Nyquist"),
+        (FOPID_FILE + '[implementation]\nmethod = "magic"\n', "magic"),
         ('type = "fopid"\nkp = [1.0\n', "malformed"),
         ('type = "lqr"\n', "type"),
-        ('type = "fopid"\nkp = "one"\n', "kp"),
-        ('type = "fopid"\nkpp = 1.0\n', "kpp"),
-        ('type = "fopid"\nkp = 1.0\n[implementation]\norder = 0\n', "order"),
-        ('type = "fopid"\nkp = 1.0\n[implementation]\nmemory = -1\n', "memory"),
-        ('type = "fopid"\nkp = 1.0\n[implementation]\nderivative_filter = -5.0\n', "derivative_filter"),
-        ('type = "fopid"\nkp = 1.0\n[implementation]\nw_low = 10.0\nw_high = 1.0\n', "w_low"),
-        ('type = "fopid"\nkp = 1.0\n[implementation]\nspeed = 1\n', "speed"),
-        ('type = "fopid"\nkp = 1.0\nu_min = 2.0\nu_max = 1.0\n', "u_min"),
-        ('type = "fopid"\nkp = 1.0\nderivative_on = "reference"\n', "derivative_on"),
-        ('type = "pid"\nkp = 1.0\nlam = 0.5\n', "lam"),
+        (FOPID_FILE.replace("kp = 1.0", 'kp = "one"'), "kp"),
+        (FOPID_FILE + "kpp = 1.0\n", "kpp"),
+        (FOPID_FILE + "[implementation]\norder = 0\n", "order"),
+        (FOPID_FILE + "[implementation]\nmemory = -1\n", "memory"),
+        (FOPID_FILE + "[implementation]\nderivative_filter = -5.0\n", "derivative_filter"),
+        (FOPID_FILE + "[implementation]\nw_low = 10.0\nw_high = 1.0\n", "w_low"),
+        (FOPID_FILE + "[implementation]\nspeed = 1\n", "speed"),
+        (FOPID_FILE + "u_min = 2.0\nu_max = 1.0\n", "u_min"),
+        (FOPID_FILE + 'derivative_on = "reference"\n', "derivative_on"),
+        (PID_FILE + "lam = 0.5\n", "lam"),
         ('type = "terms"\n', "terms"),
         ('type = "terms"\nterms = [[1.0, 2.5]]\n', "outside"),
-        ('type = "fopid"\nkp = true\n', "kp"),
+        (FOPID_FILE.replace("kp = 1.0", "kp = true"), "kp"),
         ("", "type"),
     ],
 )
@@ -234,6 +239,84 @@ def test_bad_files_are_one_line_bad_input(tmp_path, text, fragment):
         load_controller(str(path))
     assert fragment in str(info.value)
     assert "\n" not in str(info.value)
+
+
+def _without_key(text: str, key: str) -> str:
+    lines = text.splitlines(keepends=True)
+    kept = [ln for ln in lines if not ln.replace(" ", "").startswith(f"{key}=")]
+    assert len(kept) == len(lines) - 1, f"{key} not in the file"
+    return "".join(kept)
+
+
+@pytest.mark.parametrize(
+    "shipped, key",
+    [("pid", k) for k in ("kp", "ki", "kd")] + [("fopid", k) for k in ("kp", "ki", "kd", "lam", "mu")],
+)
+def test_a_shipped_file_missing_a_gain_or_order_is_bad_input_naming_it(tmp_path, shipped, key):
+    """QA: fopid.toml without its kp line ran with kp = 0 (C = 0.799 s^1.134 + 29.365 s^-0.011)."""
+    from pservo.controllers import SHIPPED_CONTROLLERS
+    from pservo.paths import calibration
+
+    path = tmp_path / f"no{key}.toml"
+    path.write_text(_without_key(calibration(SHIPPED_CONTROLLERS[shipped]).read_text(), key))
+    with pytest.raises(BadInput, match=f"missing key '{key}'") as info:
+        load_controller(str(path))
+    assert "\n" not in str(info.value) and str(path) in str(info.value)
+
+
+def test_every_missing_key_is_named_and_terms_needs_its_terms(tmp_path):
+    path = tmp_path / "c.toml"
+    path.write_text('type = "fopid"\nki = 1.0\nlam = 0.5\n')
+    with pytest.raises(BadInput, match="missing keys 'kp', 'kd', 'mu'"):
+        load_controller(str(path))
+    path.write_text('type = "terms"\n')
+    with pytest.raises(BadInput, match="missing key 'terms'"):
+        load_controller(str(path))
+
+
+def test_required_keys_given_as_zero_load_and_the_rest_keep_their_defaults(tmp_path):
+    from pservo.controllers.params import DEFAULT_TS, DEFAULT_U_MAX, DEFAULT_U_MIN, PID_IMPLEMENTATION
+
+    path = tmp_path / "c.toml"
+    path.write_text(FOPID_FILE)
+    p = load_controller(str(path)).params
+    assert (p.kp, p.ki, p.kd, p.lam, p.mu) == (1.0, 0.0, 0.0, 1.0, 1.0)
+    assert (p.ts, p.u_min, p.u_max, p.derivative_on, p.description) == (DEFAULT_TS, DEFAULT_U_MIN, DEFAULT_U_MAX,
+                                                                       "error", "")
+    assert p.implementation == Implementation()
+    path.write_text(PID_FILE.replace("kp = 1.0", "kp = 0"))
+    p = load_controller(str(path)).params
+    assert (p.type, p.kp, p.ki, p.kd) == ("pid", 0.0, 0.0, 0.0)
+    assert p.implementation == PID_IMPLEMENTATION
+    path.write_text('type = "terms"\nterms = [[4.0, 0.0]]\n')
+    assert load_controller(str(path)).params.terms == ((4.0, 0.0),)
+
+
+@pytest.mark.parametrize("shipped", ["pid", "fopid", "pid-study", "fopid-study"])
+def test_shipped_controller_files_still_load(shipped):
+    assert load_controller(shipped).params.kp > 0
+
+
+@pytest.mark.parametrize(
+    "params",
+    [
+        ControllerParams(type="pid", kp=6.786),  # ki = kd = 0 as the tuner may leave them
+        ControllerParams(type="fopid", kd=0.799, mu=1.134),
+        ControllerParams(type="terms", terms=((3.0, 0.0), (2.0, -0.5))),
+        ControllerParams(type="fopid", kp=2.0, implementation=Implementation(loop_plant="1/s", loop_t_end=0.5)),
+    ],
+)
+def test_files_pservo_writes_load_back(tmp_path, params):
+    path = tmp_path / "c.toml"
+    save_controller_file(path, params)
+    assert load_controller_file(path).params == params
+
+
+def test_expressions_are_not_files_and_need_no_keys():
+    p = load_controller("4").params
+    assert (p.type, p.kp, p.ki, p.kd) == ("fopid", 4.0, 0.0, 0.0)
+    p = load_controller("7.609+29.365*s^-0.011+0.799*s^1.134").params
+    assert (p.kp, p.ki, p.lam, p.kd, p.mu) == pytest.approx((7.609, 29.365, 0.011, 0.799, 1.134))
 
 
 @pytest.mark.parametrize("spec", ["1/(s+1)", "s^2", "3*s^-2.5", "", "x+1", "nofile.toml"])

@@ -7,7 +7,9 @@ as parsed from an expression such as ``"4"`` or
 ``"7.609+29.365*s^-0.011+0.799*s^1.134"``).
 
 File keys: ``type``, ``kp``, ``ki``, ``kd``, ``lam``, ``mu`` (``terms = [[k, a],
-...]`` for type ``terms``), ``ts`` (s), ``u_min``, ``u_max`` (V relative to the
+...]`` for type ``terms``), required as :data:`REQUIRED_KEYS` says (pid: the
+three gains; fopid: the gains and both orders; a zero gain is written as 0),
+and, with defaults, ``ts`` (s), ``u_min``, ``u_max`` (V relative to the
 valve centre, default -5..+5: the whole valve range), ``derivative_on``
 (``"error"``, the paper's and the default, or ``"measurement"``),
 ``description``, and ``[implementation]``: ``method``, ``w_low``, ``w_high``
@@ -44,6 +46,9 @@ METHODS = ("fit", "oustaloup", "refined-oustaloup", "grunwald-letnikov")
 #: Implementation methods of the classic PID (its derivative also by a fit, if asked).
 PID_METHODS = ("tustin", "fit")
 TYPES = ("pid", "fopid", "terms")
+#: Keys a controller file of each type must give: a gain left out is an error,
+#: not a silent 0 (write a zero gain as 0).
+REQUIRED_KEYS = {"pid": ("kp", "ki", "kd"), "fopid": ("kp", "ki", "kd", "lam", "mu"), "terms": ("terms",)}
 
 
 @dataclass(frozen=True)
@@ -243,8 +248,8 @@ class ControllerParams:
                 raise BadInput(f"{source}: {k} must be a number, got {v!r}")
             values[k] = float(v)
         terms: tuple = ()
-        if kind == "terms":
-            raw = data.get("terms")
+        if kind == "terms" and "terms" in data:
+            raw = data["terms"]
             if not isinstance(raw, list) or not raw or not all(
                 isinstance(t, list) and len(t) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in t)
                 for t in raw
@@ -255,6 +260,13 @@ class ControllerParams:
             raise BadInput(f"{source}: 'terms' is only for type \"terms\"")
         if kind == "pid" and ("lam" in data or "mu" in data):
             raise BadInput(f"{source}: a pid controller has no 'lam' or 'mu' (use type = \"fopid\")")
+        missing = [k for k in REQUIRED_KEYS[kind] if k not in data]
+        if missing:
+            raise BadInput(
+                f"{source}: missing key{'s' if len(missing) > 1 else ''} {', '.join(repr(k) for k in missing)}: "
+                f"a {kind} controller needs {', '.join(REQUIRED_KEYS[kind])}"
+                + (" (write a zero gain as 0)" if kind != "terms" else "")
+            )
         params = cls(
             type=kind,
             terms=terms,
