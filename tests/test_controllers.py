@@ -433,3 +433,12 @@ def test_pid_with_a_fitted_derivative_is_accurate_in_band():
     assert np.max(np.abs(np.degrees(np.angle(ratio)))) < 0.3
     with pytest.raises(BadInput):
         SumOfPowersController(params.replace(implementation=Implementation(method="oustaloup")))
+
+
+def test_a_terms_file_with_pid_gains_too_is_bad_input(tmp_path):
+    path = tmp_path / "t.toml"
+    path.write_text('type = "terms"\nterms = [[1.0, 0.0], [0.5, -0.5]]\nkp = 3.0\n')
+    with pytest.raises(BadInput, match="not kp"):
+        load_controller_file(path)
+    path.write_text('type = "terms"\nterms = [[1.0, 0.0], [0.5, -0.5]]\n')
+    assert load_controller_file(path).ideal_tf().freqresp(np.array([1.0]))[0] == pytest.approx(1.0 + 0.5 * 1j ** -0.5)

@@ -258,6 +258,9 @@ class ControllerParams:
             terms = tuple((float(k), float(a)) for k, a in raw)
         elif "terms" in data:
             raise BadInput(f"{source}: 'terms' is only for type \"terms\"")
+        if kind == "terms" and any(k in data for k in ("kp", "ki", "kd", "lam", "mu")):
+            extra = [k for k in ("kp", "ki", "kd", "lam", "mu") if k in data]
+            raise BadInput(f"{source}: a terms controller takes its gains from 'terms', not {', '.join(extra)}")
         if kind == "pid" and ("lam" in data or "mu" in data):
             raise BadInput(f"{source}: a pid controller has no 'lam' or 'mu' (use type = \"fopid\")")
         missing = [k for k in REQUIRED_KEYS[kind] if k not in data]
