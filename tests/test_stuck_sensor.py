@@ -14,6 +14,7 @@ import pservo.runner.run as runner_run
 from pservo.devices import open_device
 from pservo.devices.base import Device, Sample
 from pservo.devices.can import Faults
+from pservo.errors import BadInput
 from pservo.paths import calibration
 from pservo.runner import run_identify, run_track, run_warmup
 from pservo.runner.safety import STUCK_VS, SafetyMonitor, StuckDetector
@@ -223,3 +224,20 @@ def test_stuck_sensor_over_can_at_the_sine_turning_point_fails_the_run_in_time(t
         assert valve[-1] == CENTRE
         assert wait_until(lambda: emulator.valve_v == pytest.approx(CENTRE, abs=1e-3), 1.0)
         assert math.isfinite(position[-1])
+
+
+def test_rig_file_sets_the_stuck_thresholds(tmp_path):
+    from pservo.store.rigfile import load_rig
+
+    rig = load_rig(calibration("laski/rig-sim-datasheet.toml"))
+    assert (rig.limits.stuck_vs, rig.limits.stuck_deadband_v) == (0.08, 0.03)
+    monitor = SafetyMonitor(rig.limits, 5.0, 1e-3)
+    assert (monitor.stuck.vs, monitor.stuck.deadband_v) == (0.08, 0.03)
+    default = load_rig(calibration("laski/rig-sim.toml"))
+    assert (SafetyMonitor(default.limits, 5.0, 1e-3).stuck.vs, default.limits.stuck_vs) == (STUCK_VS, STUCK_VS)
+    text = calibration("laski/rig-sim.toml").read_text()
+    for bad in ("stuck_vs = 0.0", "stuck_deadband_v = 1.5", "stuck_vs = \"x\""):
+        path = tmp_path / "rig.toml"
+        path.write_text(text.replace("[limits]\n", f"[limits]\n{bad}\n", 1))
+        with pytest.raises(BadInput, match="stuck"):
+            load_rig(path)

@@ -35,9 +35,11 @@ from pservo.errors import BadInput
 from pservo.store.rigfile import SafetyLimits
 
 #: stuck sensor: trip at this much net valve command (V s, beyond the dead-band) under an unchanged reading
-STUCK_VS = 0.02
+#: (the rig file's [limits] stuck_vs sets it per rig)
+STUCK_VS = SafetyLimits.stuck_vs
 #: ... not counting this much of each sample's command offset (V): below it the valve's leakage, not its opening, sets the flow
-STUCK_DEADBAND_V = 0.01
+#: ([limits] stuck_deadband_v)
+STUCK_DEADBAND_V = SafetyLimits.stuck_deadband_v
 #: ... and counting an offset only up to this (V): beyond it the valve's opening, and the flow, grow little
 STUCK_CAP_V = 1.0
 #: ... nor the commands of the last this long (s): spool, pressure and inertia lag before the piston can show a move
@@ -187,12 +189,15 @@ class StuckDetector:
 class SafetyMonitor:
     """Per-sample checks (module docstring); :meth:`check` raises SafetyStop."""
 
-    def __init__(self, limits: SafetyLimits, centre_v: float, ts_s: float, *, stuck_vs: float = STUCK_VS,
-                 stuck_deadband_v: float = STUCK_DEADBAND_V, stuck_cap_v: float = STUCK_CAP_V,
+    def __init__(self, limits: SafetyLimits, centre_v: float, ts_s: float, *, stuck_vs: float | None = None,
+                 stuck_deadband_v: float | None = None, stuck_cap_v: float = STUCK_CAP_V,
                  stuck_lag_s: float = STUCK_LAG_S):
+        """``stuck_vs`` / ``stuck_deadband_v``: None = the rig's (``limits``)."""
         self.limits = limits
         self.centre_v = float(centre_v)
-        self.stuck = StuckDetector(centre_v, ts_s, stuck_vs, stuck_deadband_v, stuck_cap_v, stuck_lag_s)
+        vs = limits.stuck_vs if stuck_vs is None else stuck_vs
+        deadband = limits.stuck_deadband_v if stuck_deadband_v is None else stuck_deadband_v
+        self.stuck = StuckDetector(centre_v, ts_s, vs, deadband, stuck_cap_v, stuck_lag_s)
 
     def check(self, sample: Sample, reference_m: float, last_valve_v: float) -> None:
         """Check one reading; ``last_valve_v`` the command in force while it was taken (absolute V)."""

@@ -8,6 +8,8 @@ Common sections, read here::
     [limits]  position_min_m, position_max_m  (soft limits; leaving them stops a run)
               watchdog_s    (sensor silent longer than this stops a run)
               max_error_m   (|reference - position| above this is a diverging loop)
+              stuck_vs, stuck_deadband_v  (stuck sensor: net valve command, V s beyond
+                            a dead-band in V, under an unchanged reading; pservo.runner.safety)
 
 Back-end sections (``[sim]``, ``[can]``, ...) are kept in :attr:`Rig.raw` and
 read by their back ends.
@@ -33,6 +35,11 @@ class SafetyLimits:
     position_max_m: float = 0.55
     watchdog_s: float = 0.05
     max_error_m: float = 0.25
+    #: stuck sensor: trip at this much net valve command (V s, beyond the dead-band) under an
+    #: unchanged reading; measured on the laski sim (pservo.runner.safety)
+    stuck_vs: float = 0.02
+    #: ... not counting this much of each sample's command offset (V)
+    stuck_deadband_v: float = 0.01
 
     def contains(self, position_m: float) -> bool:
         return self.position_min_m <= position_m <= self.position_max_m
@@ -81,13 +88,15 @@ def load_rig(path: Path) -> Rig:
         **_floats(
             data.get("limits", {}),
             f"{where} [limits]",
-            {"position_min_m", "position_max_m", "watchdog_s", "max_error_m"},
+            {"position_min_m", "position_max_m", "watchdog_s", "max_error_m", "stuck_vs", "stuck_deadband_v"},
         )
     )
     if not limits.position_min_m < limits.position_max_m:
         raise BadInput(f"{where} [limits]: need position_min_m < position_max_m")
     if limits.watchdog_s <= 0 or limits.max_error_m <= 0:
         raise BadInput(f"{where} [limits]: watchdog_s and max_error_m must be positive")
+    if limits.stuck_vs <= 0 or not 0 <= limits.stuck_deadband_v < 1.0:
+        raise BadInput(f"{where} [limits]: need stuck_vs > 0 (V s) and 0 <= stuck_deadband_v < 1 V")
     return Rig(kind=kind, name=device.get("name", Path(path).stem), valve=valve, limits=limits, raw=data, path=Path(path))
 
 
