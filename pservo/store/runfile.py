@@ -402,17 +402,24 @@ class RunRecord:
 
 
 def _decode(value):
-    if isinstance(value, bytes):
-        value = value.decode("utf-8", "replace")
     if isinstance(value, np.generic):
         value = value.item()
+    if isinstance(value, bytes):
+        value = value.decode("utf-8", "replace")
+    if isinstance(value, str):
+        # h5py gives bytes that are not UTF-8 as lone surrogates ("surrogateescape"),
+        # which no text file or terminal can take: replace them, as for bytes.
+        try:
+            value = value.encode("utf-8", "surrogateescape").decode("utf-8", "replace")
+        except UnicodeEncodeError:
+            value = value.encode("utf-8", "replace").decode("utf-8")
     return value
 
 
 def open_run(path: Path) -> RunRecord:
     """Read a run file. An interrupted run (status ``running``) reads fine:
     its signals are cut to the length all of them reached. A file that is not
-    a pservo run: BadInput."""
+    a pservo run, or whose HDF5 structure is damaged: BadInput naming the file."""
     path = Path(path)
     if not path.is_file():
         raise BadInput(f"run file not found: {path}")
@@ -422,42 +429,69 @@ def open_run(path: Path) -> RunRecord:
         if "unable to lock file" in str(exc):  # HDF5 file locking: the writer is still running
             raise BadInput(f"{path} is being written by a run that is still going (the file is locked); "
                            "read it when the run has ended") from None
-        raise BadInput(f"{path} is not a readable HDF5 run file ({exc})") from None
-    with h5:
-        schema = _decode(h5.attrs.get("schema", ""))
-        if schema != SCHEMA:
-            raise BadInput(f"{path} is not a pservo run file (schema {schema!r}, expected {SCHEMA!r})")
-        attrs = {}
-        for name, value in h5.attrs.items():
-            value = _decode(value)
-            if name in JSON_ATTRS or (isinstance(value, str) and value[:1] in "{["):
-                try:
-                    value = json.loads(value)
-                except (json.JSONDecodeError, TypeError):
-                    pass
-            attrs[name] = value
-        units = {}
-        signals = {}
-        group = h5.get("signals")
-        if not isinstance(group, h5py.Group):
-            raise BadInput(f"{path}: run file without a signals group")
-        for name in group:
-            signals[name] = np.asarray(group[name][()], dtype=np.float64)
-            units[name] = _decode(group[name].attrs.get("units", ""))
-        if signals:
-            # A writer killed between resizing two datasets leaves them unequal.
-            n = min(a.size for a in signals.values())
-            signals = {k: v[:n] for k, v in signals.items()}
-        events = []
-        group = h5.get("events")
-        if isinstance(group, h5py.Group) and {"t", "code", "text"} <= set(group):
-            ts = group["t"][()]
-            codes = group["code"][()]
-            texts = group["text"][()]
-            n = min(len(ts), len(codes), len(texts))
-            events = [(float(ts[i]), _decode(codes[i]), _decode(texts[i])) for i in range(n)]
-        metrics = {}
-        group = h5.get("metrics")
-        if isinstance(group, h5py.Group):
-            metrics = {k: _decode(v) for k, v in group.attrs.items() if k != "units"}
+        raise BadInput(f"{path} is not a readable HDF5 run file ({_one_line(exc)})") from None
+    try:
+        with h5:
+            return _read_run(h5, path)
+    except BadInput:
+        raise
+    except (OSError, RuntimeError, KeyError, ValueError, TypeError, IndexError, MemoryError) as exc:
+        # h5py's errors on damaged internals (a bad heap, an object header or
+        # attribute message that does not decode, data past the end of the file)
+        raise BadInput(f"{path} is not a readable HDF5 run file ({_one_line(exc)})") from None
+
+
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split()).strip("'\"")
+    return text or type(exc).__name__
+
+
+def _read_run(h5: h5py.File, path: Path) -> RunRecord:
+    schema = _decode(h5.attrs.get("schema", ""))
+    if schema != SCHEMA:
+        raise BadInput(f"{path} is not a pservo run file (schema {schema!r}, expected {SCHEMA!r})")
+    attrs = {}
+    for name, value in h5.attrs.items():
+        name, value = _decode(name), _decode(value)  # a damaged name may not be UTF-8
+        if name in JSON_ATTRS or (isinstance(value, str) and value[:1] in "{["):
+            try:
+                value = json.loads(value)
+            except (json.JSONDecodeError, TypeError):
+                pass
+        attrs[name] = value
+    for name, allowed in (("kind", KINDS), ("status", STATUSES)):
+        if attrs.get(name) not in allowed:
+            raise BadInput(f"{path}: damaged run file: {name} {attrs.get(name)!r} is not one of {', '.join(allowed)}")
+    units = {}
+    signals = {}
+    group = h5.get("signals")
+    if not isinstance(group, h5py.Group):
+        raise BadInput(f"{path}: run file without a signals group")
+    # Uncompressed: no dataset holds more than the file (a block beyond it at most,
+    # from a writer killed between resizing and writing). A larger shape is damage.
+    most = path.stat().st_size // 8 + (1 << 20)
+    for name in group:
+        ds = group[name]
+        if not isinstance(ds, h5py.Dataset) or ds.ndim != 1 or ds.size > most:
+            raise BadInput(f"{path}: damaged run file: signals/{name} is not a 1-D series the file can hold "
+                           f"(shape {getattr(ds, 'shape', None)})")
+        name = _decode(name)
+        signals[name] = np.asarray(ds[()], dtype=np.float64)
+        units[name] = _decode(ds.attrs.get("units", ""))
+    if signals:
+        # A writer killed between resizing two datasets leaves them unequal.
+        n = min(a.size for a in signals.values())
+        signals = {k: v[:n] for k, v in signals.items()}
+    events = []
+    group = h5.get("events")
+    if isinstance(group, h5py.Group) and {"t", "code", "text"} <= set(group):
+        ts = group["t"][()]
+        codes = group["code"][()]
+        texts = group["text"][()]
+        n = min(len(ts), len(codes), len(texts))
+        events = [(float(ts[i]), _decode(codes[i]), _decode(texts[i])) for i in range(n)]
+    metrics = {}
+    group = h5.get("metrics")
+    if isinstance(group, h5py.Group):
+        metrics = {_decode(k): _decode(v) for k, v in group.attrs.items() if k != "units"}
     return RunRecord(path=path, attrs=attrs, signals=signals, events=events, metrics=metrics, units=units)
