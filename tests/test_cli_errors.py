@@ -52,6 +52,30 @@ def _track_run(tmp, status="complete", controller="pid", n=500):
     return rf.path
 
 
+# 3: a TOML argument that is not UTF-8 (a run file, say) ------------------------------
+@pytest.mark.parametrize(
+    "args, what",
+    [
+        (["tune", "{f}", "--controller", "pid"], "model"),
+        (["--device", "model:{f}", "check"], "model"),
+        (["track", "--ref", "sine", "--controller", "{f}"], "controller"),
+        (["--rig", "{f}", "check"], "rig"),
+        (["response", "{f}"], "model"),
+        (["bode", "{f}"], "model or controller"),
+        (["export-controller", "{f}"], "controller"),
+    ],
+)
+def test_toml_that_is_not_utf8_is_bad_input(tmp_path, args, what):
+    run = _track_run(tmp_path)
+    latin1 = tmp_path / "latin1.toml"
+    latin1.write_bytes('expression = "1/s"  # d\xe9bit\n'.encode("latin-1"))
+    for f, hint in ((run, True), (latin1, False)):
+        res = _invoke(*[a.format(f=f) for a in args])
+        line = _one_error_line(res)
+        assert f"{what} file {f} is not a UTF-8 TOML file" in line, line
+        assert ("this looks like an HDF5 run file" in line) == hint, line
+
+
 # 4: damaged HDF5 internals --------------------------------------------------------
 def test_damaged_run_files_are_bad_input(tmp_path):
     """Fuzz-style, with a fixed seed: damaged copies of a run file written by the
@@ -104,3 +128,28 @@ def test_open_run_names_the_file_for_damaged_values(tmp_path):
         h5.attrs["status"] = "complet"
     with pytest.raises(BadInput, match=r"damaged run file: status 'complet'"):
         open_run(path)
+
+
+# 5: every file write goes one way --------------------------------------------------
+@pytest.fixture(scope="module")
+def step_run(tmp_path_factory):
+    from pservo.runner import run_identify
+
+    result = run_identify("step", runs_dir=tmp_path_factory.mktemp("step"), seed=3)
+    assert result.ok, result.reason
+    return result.path
+
+
+def test_fit_into_a_missing_folder_is_bad_input(step_run, tmp_path):
+    out = tmp_path / "nonexistent" / "G.toml"
+    line = _one_error_line(_invoke("fit", step_run, "--model", "tf3", "-o", out))
+    assert f"cannot write the model file {out}: No such file or directory" in line
+    assert not out.parent.exists()
+
+
+def test_controller_file_into_a_missing_folder_is_bad_input(tmp_path):
+    from pservo.controllers import load_controller, save_controller_file
+    from pservo.errors import BadInput
+
+    with pytest.raises(BadInput, match="cannot write"):
+        save_controller_file(tmp_path / "no" / "c.toml", load_controller("pid"))

@@ -64,17 +64,41 @@ def read_toml(path: Path, what: str) -> dict:
         raise BadInput(f"{what} file is a directory: {path}") from None
     except tomllib.TOMLDecodeError as exc:
         raise BadInput(f"malformed {what} file {path}: {exc}") from None
+    except UnicodeDecodeError:  # TOML is UTF-8 text; tomllib decodes it before parsing
+        raise BadInput(f"{what} file {path} is not a UTF-8 TOML file{_looks_like(path)}") from None
     except OSError as exc:
         raise BadInput(f"cannot read {what} file {path}: {exc.strerror}") from None
 
 
-def write_toml(path: Path, data: dict) -> None:
-    """Write atomically: a partial file never replaces a good one."""
+#: the first bytes of every HDF5 file (a run file given where a TOML file belongs)
+HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+
+
+def _looks_like(path: Path) -> str:
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(len(HDF5_SIGNATURE))
+    except OSError:
+        return ""
+    return " (this looks like an HDF5 run file)" if head == HDF5_SIGNATURE else ""
+
+
+def write_toml(path: Path, data: dict, what: str = "") -> None:
+    """Write atomically: a partial file never replaces a good one. Every TOML file
+    pservo writes (models, controllers) goes through here: a folder that does not
+    exist or cannot be written is BadInput, ``cannot write ...``."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as fh:
-        tomli_w.dump(data, fh)
-    tmp.replace(path)
+    try:
+        with open(tmp, "wb") as fh:
+            tomli_w.dump(data, fh)
+        tmp.replace(path)
+    except OSError as exc:
+        try:
+            tmp.unlink(missing_ok=True)
+        except OSError:
+            pass
+        raise BadInput(f"cannot write {what + ' file ' if what else ''}{path}: {exc.strerror or exc}") from None
 
 
 def load_model_file(path: Path) -> Model:
@@ -95,7 +119,7 @@ def load_model_file(path: Path) -> Model:
 
 
 def save_model_file(path: Path, model: Model) -> None:
-    write_toml(path, model.to_dict())
+    write_toml(path, model.to_dict(), "the model")
 
 
 def resolve_model(spec: str) -> Model:
@@ -104,6 +128,8 @@ def resolve_model(spec: str) -> Model:
     spec = spec.strip()
     if spec in SHIPPED_MODELS:
         return load_model_file(calibrations_dir() / SHIPPED_MODELS[spec])
+    if Path(spec).is_dir():
+        raise BadInput(f"{spec} is a directory, not a model file or expression")
     if spec.endswith(".toml") or Path(spec).is_file():
         return load_model_file(Path(spec))
     return Model(tf=parse(spec), expression=spec, description="expression")
