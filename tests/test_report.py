@@ -86,3 +86,21 @@ def test_cli_report_formats_and_figures(tmp_path):
     assert (tmp_path / "fig" / f"{p.stem}-sine-H-pid.png").stat().st_size > 1000
     res = CliRunner().invoke(cli, ["report", str(tmp_path / "nothing.h5")])
     assert res.exit_code == 2
+
+
+def test_duration_is_the_recorded_time_of_runs_that_are_not_complete(tmp_path):
+    # every run plans the test window [1.0, 2.4] s; 101 samples at 1 ms record 0.1 s
+    paths = [_run(tmp_path, status="complete"), _run(tmp_path, status="aborted"),
+             _run(tmp_path, status="failed"), _run(tmp_path, status="running"),
+             _run(tmp_path, kind="identify-dft", ref=None, status="running", n=2601)]
+    rows = report.rows_of(paths)
+    assert [r["status"] for r in rows] == ["complete", "aborted", "failed", "interrupted", "interrupted"]
+    assert rows[0]["duration"] == pytest.approx(1.4)  # complete: the test window, as before
+    assert [r["duration"] for r in rows[1:]] == pytest.approx([0.1, 0.1, 0.1, 2.6])
+    data = json.loads(report.to_json(rows))
+    assert data[4]["duration"] == pytest.approx(2.6)
+    (other,) = [t for t in report.tables(rows) if t.title == "Other runs"]
+    assert other.rows[0][4] == "2.6"
+    (sim,) = [t for t in report.tables(rows[1:4]) if t.title.startswith("Simulation")]
+    assert sim.rows[0][-1] == "0.1"  # "time (s)" of a row of stopped runs
+    assert "duration" in report.__doc__ and "recorded" in report.__doc__

@@ -12,6 +12,13 @@ into tables (:func:`tables`):
 A cell holds the mean ISE of the *complete* runs that fall in it (and their
 count when more than one); interrupted, aborted or failed runs are shown by
 their status and never averaged in.
+
+``duration`` (json and csv; "time (s)" in the tables), in seconds: for a
+complete run the length of its test window (the span the metrics are over;
+the whole record when the file names no window); for a run that is not
+complete (aborted, failed, interrupted) the time it recorded, from the first
+to the last sample of its ``t`` signal, since the planned window was never
+run through. The track tables show the longest in each row.
 """
 
 from __future__ import annotations
@@ -76,9 +83,13 @@ def reference_label(record) -> str | None:
 
 
 def _duration(record) -> float | None:
+    """See the module doc: the test window of a complete run, the recorded time of any other."""
     w = record.attrs.get("test_window_s")
-    if isinstance(w, (list, tuple)) and len(w) == 2:
-        return _finite_or_none(float(w[1]) - float(w[0]))
+    if record.status_text == "complete" and isinstance(w, (list, tuple)) and len(w) == 2:
+        try:
+            return _finite_or_none(float(w[1]) - float(w[0]))
+        except (TypeError, ValueError):
+            pass
     t = record.signals.get("t")
     if t is not None and len(t) > 1:
         return _finite_or_none(t[-1] - t[0])
