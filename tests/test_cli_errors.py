@@ -52,6 +52,56 @@ def _track_run(tmp, status="complete", controller="pid", n=500):
     return rf.path
 
 
+# 2: Ctrl-C while the command line is imported ------------------------------------
+def test_ctrl_c_during_imports_is_one_line_and_130():
+    # A KeyboardInterrupt raised while the commands are imported and registered,
+    # exactly where Ctrl-C in the first half-second lands.
+    code = """
+        import sys
+        class CtrlC:
+            def find_spec(self, name, path=None, target=None):
+                if name == "pservo.cli.acquire":
+                    raise KeyboardInterrupt
+        sys.meta_path.insert(0, CtrlC())
+        sys.argv = ["pservo", "track", "--ref", "sine"]
+        from pservo.cli.main import main
+        main()
+    """
+    res = _python(code)
+    assert res.returncode == 130, res.stderr
+    assert res.stderr == "pservo: error: interrupted\n" and res.stdout == ""
+
+
+def test_real_sigint_early_never_prints_a_traceback(tmp_path):
+    proc = subprocess.Popen([sys.executable, "-m", "pservo", "track", "--ref", "sine"], cwd=tmp_path,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        out, err = proc.communicate(timeout=0.3)
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=60)
+    # killed before Python's handler exists (-SIGINT, silent), interrupted while
+    # importing (one line), or an aborted run (its summary): never a traceback
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
+    assert proc.returncode in (130, -signal.SIGINT), err
+    if len(err.strip().splitlines()) == 1:
+        assert err == "pservo: error: interrupted\n"
+
+
+# 9: SIGTERM is one Ctrl-C for the analysis commands too ----------------------------
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_tune_interrupted_by_a_signal_is_one_line_and_130(tmp_path, signum):
+    proc = subprocess.Popen([sys.executable, "-m", "pservo", "tune", "H", "--controller", "pid"], cwd=tmp_path,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    first = proc.stderr.readline()  # "tuning pid on H ...": the work has begun
+    assert first.startswith("tuning pid on H"), first
+    proc.send_signal(signum)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, (proc.returncode, err)
+    assert err.strip().splitlines() == ["pservo: error: interrupted"], err
+    assert out == "" and not (tmp_path / "pid-tuned.toml").exists()
+
+
 # 3: a TOML argument that is not UTF-8 (a run file, say) ------------------------------
 @pytest.mark.parametrize(
     "args, what",
@@ -153,3 +203,26 @@ def test_controller_file_into_a_missing_folder_is_bad_input(tmp_path):
 
     with pytest.raises(BadInput, match="cannot write"):
         save_controller_file(tmp_path / "no" / "c.toml", load_controller("pid"))
+
+
+# 6: usage errors are one line; a bare group shows its help ---------------------------
+@pytest.mark.parametrize("args, words", [([], "Usage: pservo [OPTIONS] COMMAND"),
+                                         (["identify"], "Usage: pservo identify [OPTIONS] COMMAND")])
+def test_a_bare_group_prints_its_help(args, words):
+    res = _invoke(*args)
+    assert res.exit_code == 0 and res.stderr == ""
+    assert res.stdout.startswith(words) and "Commands:" in res.stdout
+
+
+@pytest.mark.parametrize(
+    "args, expected",
+    [
+        (["track"], "pservo: error: Missing option '--ref' (choose from sine, step, ramp, multistep) "
+                    "(see 'pservo track --help')"),
+        (["--device", "sim"], "pservo: error: Missing command. (see 'pservo --help')"),
+        (["report"], "pservo: error: Missing argument 'RUNS...'. (see 'pservo report --help')"),
+        (["identify", "nosuch"], "pservo: error: No such command 'nosuch'. (see 'pservo identify --help')"),
+    ],
+)
+def test_usage_errors_are_one_line(args, expected):
+    assert _one_error_line(_invoke(*args)) == expected

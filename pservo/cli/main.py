@@ -1,100 +1,54 @@
-"""``pservo``: the command line (design.md). Commands parse, call one library
-function and print; they live one module per group and are registered here."""
+"""``pservo``'s console entry point (``pservo.cli.main:main``).
+
+This module is kept free of imports that take time: the command line itself
+(click, rich and every command module, :mod:`pservo.cli.app`) is imported
+inside :func:`main`, so that Ctrl-C or SIGTERM at any moment, the first
+half-second of imports included, ends in the one line
+``pservo: error: interrupted`` and exit status 130, never a traceback.
+"""
 
 from __future__ import annotations
 
+import signal
 import sys
-import traceback
-from pathlib import Path
+import threading
 
-import click
-
-from pservo import __version__
-from pservo.cli.context import AppContext
-from pservo.errors import PservoError
+#: exit status of an interrupted command (128 + SIGINT, the shell's convention for Ctrl-C);
+#: SIGTERM is one Ctrl-C (design.md "Stopping") and exits the same way
+EXIT_INTERRUPTED = 130
 
 
-class _Group(click.Group):
-    """Turns every error, the library's and click's usage errors alike, into one
-    line on stderr and its exit status (design.md: 2 for bad usage or input)."""
-
-    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
-        if not standalone_mode:
-            return super().main(args, prog_name, complete_var, standalone_mode, **extra)
-        try:
-            rv = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
-        except click.UsageError as exc:
-            hint = f" (see '{exc.ctx.command_path} --help')" if exc.ctx is not None else ""
-            click.echo(f"pservo: error: {exc.format_message()}{hint}", err=True)
-            sys.exit(exc.exit_code)
-        except click.ClickException as exc:
-            click.echo(f"pservo: error: {exc.format_message()}", err=True)
-            sys.exit(exc.exit_code)
-        except click.exceptions.Abort:
-            click.echo("pservo: aborted", err=True)
-            sys.exit(130)
-        sys.exit(rv if isinstance(rv, int) else 0)
-
-    def invoke(self, ctx: click.Context):
-        try:
-            return super().invoke(ctx)
-        except (click.exceptions.Exit, click.exceptions.Abort, click.ClickException):
-            raise
-        except PservoError as exc:
-            _fail(str(exc), exc.exit_code, ctx)
-        except KeyboardInterrupt:
-            _fail("interrupted", 130, ctx)
-        except Exception as exc:  # an internal error: still one line unless -v
-            _fail(f"internal error: {type(exc).__name__}: {exc} (run with -v for the traceback)", 1, ctx)
+def _sigterm_as_ctrl_c(signum, frame) -> None:
+    raise KeyboardInterrupt("SIGTERM")
 
 
-def _fail(message: str, code: int, ctx: click.Context) -> None:
-    app = ctx.find_object(AppContext)
-    if app is not None and app.verbosity > 0:
-        traceback.print_exc(file=sys.stderr)
-    click.echo(f"pservo: error: {message}", err=True)
-    ctx.exit(code)
-
-
-@click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
-@click.version_option(__version__, prog_name="pservo")
-@click.option(
-    "--device",
-    default="sim",
-    show_default=True,
-    metavar="sim|model:SPEC|can",
-    help="The rig: the physics simulator, a model (file or expression), or a real rig over CAN.",
-)
-@click.option("--rig", type=click.Path(dir_okay=False, path_type=Path), help="Rig description (TOML).")
-@click.option(
-    "--runs",
-    type=click.Path(file_okay=False, path_type=Path),
-    default=Path("runs"),
-    show_default=True,
-    help="Folder for run files.",
-)
-@click.option("--seed", type=click.IntRange(min=0), help="Random seed (recorded in every run).")
-@click.option("--realtime", is_flag=True, help="Pace simulated devices to the wall clock.")
-@click.option("-v", "--verbose", count=True, help="More output (tracebacks on errors).")
-@click.option("-q", "--quiet", is_flag=True, help="Only results on stdout, no progress.")
-@click.pass_context
-def cli(ctx, device, rig, runs, seed, realtime, verbose, quiet):
-    """Experiment runner for pneumatic position servo-drives under fractional-order control."""
-    ctx.obj = AppContext(
-        device=device, rig=rig, runs=runs, seed=seed, verbosity=-1 if quiet else verbose, realtime=realtime
-    )
-
-
-def _register() -> None:
-    from pservo.cli import acquire, analysis_tools, controller_tools, device_tools, model_tools
-
-    for module in (acquire, device_tools, model_tools, controller_tools, analysis_tools):
-        for command in module.COMMANDS:
-            cli.add_command(command)
-
-
-_register()
+def _interrupted() -> None:
+    try:
+        sys.stderr.write("pservo: error: interrupted\n")
+        sys.stderr.flush()
+    finally:
+        sys.exit(EXIT_INTERRUPTED)
 
 
 def main() -> None:
-    cli.main(prog_name="pservo")
+    try:
+        # A run routes SIGINT and SIGTERM to its own orderly stop (pservo.runner.stopping)
+        # and puts this handler back when it ends.
+        if threading.current_thread() is threading.main_thread():  # signals are only the main thread's
+            signal.signal(signal.SIGTERM, _sigterm_as_ctrl_c)
+        from pservo.cli.app import cli  # imports and registers every command
+    except KeyboardInterrupt:
+        _interrupted()
+    try:
+        cli.main(prog_name="pservo")
+    except KeyboardInterrupt:  # between click's own handlers, e.g. while the message is printed
+        _interrupted()
+
+
+def __getattr__(name: str):
+    # ``from pservo.cli.main import cli`` (tests, scripts) still works, importing it on demand.
+    if name == "cli":
+        from pservo.cli.app import cli
+
+        return cli
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
