@@ -52,6 +52,19 @@ def _track_run(tmp, status="complete", controller="pid", n=500):
     return rf.path
 
 
+# 1: rich markup ate "[aborted]" ------------------------------------------------
+def test_report_table_shows_runs_that_are_not_complete(tmp_path):
+    paths = [_track_run(tmp_path, "complete", "pid"), _track_run(tmp_path, "aborted", "pid"),
+             _track_run(tmp_path, "aborted", "fopid")]
+    res = _invoke("report", *paths)
+    assert res.exit_code == 0, res.output
+    (line,) = [row for row in res.stdout.splitlines() if "sine" in row]
+    cells = [c.strip() for c in line.strip("│ ").split("│")]
+    assert cells[0] == "sine"
+    assert cells[1] == "[aborted]"  # fopid: aborted only (was an empty cell)
+    assert cells[2] == "0.00015 [aborted]"  # pid: the complete run's ISE and the aborted one
+
+
 # 2: Ctrl-C while the command line is imported ------------------------------------
 def test_ctrl_c_during_imports_is_one_line_and_130():
     # A KeyboardInterrupt raised while the commands are imported and registered,

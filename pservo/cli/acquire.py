@@ -18,7 +18,7 @@ import click
 from rich.progress import BarColumn, Progress, TextColumn
 from rich.table import Table
 
-from pservo.cli.context import AppContext
+from pservo.cli.context import AppContext, plain
 from pservo.errors import RunFailed
 from pservo.protocols import TRACK_REFS
 from pservo.protocols.files import TS_RANGE
@@ -117,7 +117,7 @@ def _report(app: AppContext, result: RunResult, extra_rows=()) -> None:
     for row in (*rows, *extra_rows):
         table.add_row(*row)
     if result.reason:
-        table.caption = result.reason
+        table.caption = plain(result.reason)
     app.err.print(table)
 
 

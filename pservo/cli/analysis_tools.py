@@ -2,7 +2,7 @@
 
 Each parses its options, calls one function of :mod:`pservo.analysis` (or
 :mod:`pservo.runner.demo`) and prints: results on stdout, progress and notes
-on stderr. Registered by pservo.cli.main.
+on stderr. Registered by pservo.cli.app.
 """
 
 from __future__ import annotations
@@ -12,8 +12,9 @@ from pathlib import Path
 
 import click
 from rich.table import Table
+from rich.text import Text
 
-from pservo.cli.context import AppContext
+from pservo.cli.context import AppContext, plain
 
 
 def _g(x, digits=4) -> str:
@@ -65,7 +66,7 @@ def tune_cmd(app: AppContext, model, controller, output, map_file, ts, u_max, ms
     """Tune a PID or PI^lambda D^mu on a model (valve -> position) for minimum ISE."""
     from pservo.analysis.tune import tune_model
 
-    app.err.print(f"tuning {controller} on {model} (sine, step, ramp, multistep; valve +-{u_max:g} V) ...")
+    app.err.print(f"tuning {controller} on {plain(model)} (sine, step, ramp, multistep; valve +-{u_max:g} V) ...")
     result, path, map_path = tune_model(model, controller, output, map_file, ts=ts, u_min=-u_max, u_max=u_max,
                                         protocol=protocol, ms_max=ms_max)
     table = Table(title=f"{controller} tuned: {result.gains.expression()}", header_style="bold")
@@ -98,17 +99,17 @@ def report_cmd(app: AppContext, runs, fmt, figures):
         click.echo(report.to_csv(rows), nl=False)
     else:
         for t in report.tables(rows):
-            table = Table(title=t.title, header_style="bold")
+            table = Table(title=Text(t.title), header_style="bold")
             for i, col in enumerate(t.columns):
-                table.add_column(col, justify="left" if i == 0 else "right", overflow="fold")
-            for row in t.rows:
-                table.add_row(*row)
+                table.add_column(Text(str(col)), justify="left" if i == 0 else "right", overflow="fold")
+            for row in t.rows:  # run text ("[aborted]", reasons, names) is never rich markup
+                table.add_row(*(Text(str(cell)) for cell in row))
             app.out.print(table)
     if figures is not None:
         from pservo.analysis.figures import report_figures
 
         written = report_figures(runs, figures)
-        app.err.print(f"{len(written)} figure(s) in {figures}")
+        app.err.print(f"{len(written)} figure(s) in {plain(figures)}")
 
 
 @click.command("export")
@@ -138,7 +139,7 @@ def demo_cmd(ctx, out_dir, fast):
     if out_dir is None:
         runs_given = ctx.find_root().get_parameter_source("runs") == click.core.ParameterSource.COMMANDLINE
         out_dir = app.runs if runs_given else Path("demo-out")
-    app.err.print(f"pservo demo: everything goes to {out_dir}/")
+    app.err.print(f"pservo demo: everything goes to {plain(out_dir)}/")
     with _DemoView(app) as view:
         result = run_demo(out_dir, seed=app.seed, fast=fast, on_stage=view.stage, on_run=view.run,
                           rig_path=app.rig)

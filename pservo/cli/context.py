@@ -6,6 +6,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from rich.console import Console
+from rich.markup import escape
 
 
 @dataclass
@@ -19,5 +20,13 @@ class AppContext:
 
     def __post_init__(self) -> None:
         # Progress and messages go to stderr; results (tables, json, paths) to stdout.
+        # Results are data, never markup: "[aborted]" in a table cell or a path with
+        # brackets prints as it is. Messages on stderr may use markup ("[yellow]note:[/]"),
+        # so the text from users and run files in them goes through :func:`plain`.
         self.err = Console(stderr=True, quiet=self.verbosity < 0)
-        self.out = Console(highlight=False, soft_wrap=True)
+        self.out = Console(highlight=False, soft_wrap=True, markup=False)
+
+
+def plain(value) -> str:
+    """``value`` as text that rich prints as it is (markup escaped)."""
+    return escape(str(value))

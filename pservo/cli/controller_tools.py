@@ -10,7 +10,7 @@ from pathlib import Path
 
 import click
 
-from pservo.cli.context import AppContext
+from pservo.cli.context import AppContext, plain
 
 
 @click.command("export-controller")
@@ -34,8 +34,9 @@ def export_controller(app: AppContext, controller: str, fmt: str, out_dir: Path,
     paths = export_c(ctrl, out_dir, name=name, precision=precision)
     desc = ctrl.describe()
     app.err.print(
-        f"{ctrl.ideal_tf()} at ts = {ctrl.ts:g} s, {desc['states']} states, {precision}"
-        + (f", loop trim {ctrl.loop_match.gain_db:+.3f} dB (matched to {ctrl.loop_match.plant})" if ctrl.loop_match else "")
+        f"{plain(ctrl.ideal_tf())} at ts = {ctrl.ts:g} s, {desc['states']} states, {precision}"
+        + (f", loop trim {ctrl.loop_match.gain_db:+.3f} dB (matched to {plain(ctrl.loop_match.plant)})"
+           if ctrl.loop_match else "")
     )
     for path in paths:
         app.out.print(str(path))

@@ -12,7 +12,7 @@ from pathlib import Path
 import click
 from rich.table import Table
 
-from pservo.cli.context import AppContext
+from pservo.cli.context import AppContext, plain
 
 
 def _fmt(value: float, scale: float = 1.0, digits: int = 4) -> str:
@@ -31,7 +31,7 @@ def check(app: AppContext, duration: float, fmt: str) -> None:
     from pservo.devices.check import check_device
 
     with open_device(app.device, app.rig, app.seed, app.realtime) as device:
-        app.err.print(f"checking {app.device} for {duration:g} s (valve held at centre)")
+        app.err.print(f"checking {plain(app.device)} for {duration:g} s (valve held at centre)")
         report = check_device(device, duration_s=duration)
     if fmt == "json":
         app.out.print_json(json.dumps(report.as_dict(), default=str))
@@ -90,7 +90,7 @@ def emulate(app: AppContext, rig_path, duration, mode, interface, channel, drop,
         for sig, handler in previous.items():
             signal.signal(sig, handler)
         emulator.stop()
-    app.err.print("emulator stopped, valve centred: " + ", ".join(f"{k} {v}" for k, v in emulator.stats.items()))
+    app.err.print("emulator stopped, valve centred: " + plain(", ".join(f"{k} {v}" for k, v in emulator.stats.items())))
 
 
 COMMANDS: list = [check, emulate]

@@ -18,7 +18,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from pservo.cli.context import AppContext
+from pservo.cli.context import AppContext, plain
 from pservo.errors import BadInput, PservoError
 
 FORMATS = ["table", "csv", "json"]
@@ -135,7 +135,7 @@ def response_cmd(app: AppContext, plant: str, controller, kind: str, t_end: floa
         from pservo.analysis.modelplots import response_figure
 
         response_figure(t, y, plot, title=f"{kind} response of {system}", input_kind=kind)
-        app.err.print(f"plot: {plot}")
+        app.err.print(f"plot: {plain(plot)}")
 
 
 @click.command("bode")
@@ -179,7 +179,7 @@ def bode_cmd(app: AppContext, system_spec: str, w_min: float, w_max: float, poin
         if ctrl.loop_match is not None:
             m = ctrl.loop_match
             app.err.print(
-                f"implementation matched to the loop with {m.plant}: gain trim {m.gain_db:+.3f} dB, "
+                f"implementation matched to the loop with {plain(m.plant)}: gain trim {m.gain_db:+.3f} dB, "
                 f"step gap to the ideal loop {m.gap_max_before:.4f} -> {m.gap_max_after:.4f}"
             )
     elif _is_controller_spec(system_spec):
@@ -198,7 +198,7 @@ def bode_cmd(app: AppContext, system_spec: str, w_min: float, w_max: float, poin
         from pservo.analysis.modelplots import bode_figure
 
         bode_figure(w, mag, phase, plot, title=str(tf), impl=impl, impl_label=f"discrete, ts = {ts:g} s" if ts else "")
-        app.err.print(f"plot: {plot}")
+        app.err.print(f"plot: {plain(plot)}")
 
 
 COMMANDS: list = [response_cmd, bode_cmd]
