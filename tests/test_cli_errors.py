@@ -239,3 +239,42 @@ def test_a_bare_group_prints_its_help(args, words):
 )
 def test_usage_errors_are_one_line(args, expected):
     assert _one_error_line(_invoke(*args)) == expected
+
+
+# 8: messages that say what is wrong -----------------------------------------------------
+def test_a_step_too_large_is_said_to_be_the_reference(tmp_path):
+    line = _one_error_line(_invoke("--runs", tmp_path / "runs", "track", "--ref", "step", "--amplitude", "0.3"))
+    assert "the approach to the start jumps" not in line
+    assert line.startswith("pservo: error: the track reference, with the approach to its start at ")
+    assert "jumps by 0.3000 m in one sample" in line
+    assert not (tmp_path / "runs").exists() or not list((tmp_path / "runs").iterdir())
+
+
+@pytest.mark.parametrize(
+    "args, what",
+    [
+        (["track", "--ref", "sine", "--controller", "{d}"], "a controller file or expression"),
+        (["response", "H", "--controller", "{d}"], "a controller file or expression"),
+        (["export-controller", "{d}"], "a controller file or expression"),
+        (["bode", "{d}"], "a model or controller file or expression"),
+        (["response", "{d}"], "a model file or expression"),
+        (["tune", "{d}", "--controller", "pid"], "a model file or expression"),
+    ],
+)
+def test_a_directory_is_said_to_be_one(tmp_path, args, what):
+    d = tmp_path / "adir"
+    d.mkdir()
+    line = _one_error_line(_invoke("--runs", tmp_path / "runs", *[a.format(d=d) for a in args]))
+    assert line == f"pservo: error: {d} is a directory, not {what}"
+
+
+# 10: a zero model ------------------------------------------------------------------------
+def test_tune_a_zero_model_is_one_line(tmp_path):
+    zero = tmp_path / "zero.toml"
+    zero.write_text('expression = "0"\n')
+    res = subprocess.run([sys.executable, "-m", "pservo", "tune", str(zero), "--controller", "pid"], cwd=tmp_path,
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2
+    assert res.stderr.splitlines() == [f"pservo: error: the model {zero} is zero: the valve does not move the "
+                                       "position, there is nothing to tune"], res.stderr
+    assert not (tmp_path / "pid-tuned.toml").exists()

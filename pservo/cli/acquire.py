@@ -18,7 +18,7 @@ import click
 from rich.progress import BarColumn, Progress, TextColumn
 from rich.table import Table
 
-from pservo.cli.context import AppContext, plain
+from pservo.cli.context import AppContext, plain, refuse_directory
 from pservo.errors import RunFailed
 from pservo.protocols import TRACK_REFS
 from pservo.protocols.files import TS_RANGE
@@ -232,6 +232,7 @@ def identify_dft_cmd(app: AppContext, ts, protocol, amplitude, period, m):
 @click.pass_obj
 def track_cmd(app: AppContext, ref, controller, amplitude, offset, frequency, duration, ts, protocol):
     """A tracking test (sine, step, ramp, multistep) with the paper's durations by default."""
+    refuse_directory(controller, "a controller file or expression")
     with _ProgressView(app, f"track {ref}") as view:
         result = run_track(ref, controller, amplitude=amplitude, offset=offset, frequency=frequency, duration=duration,
                            ts=ts, protocol=protocol, progress=view, **_common(app))

@@ -15,6 +15,7 @@ from rich.table import Table
 from rich.text import Text
 
 from pservo.cli.context import AppContext, plain
+from pservo.errors import BadInput
 
 
 def _g(x, digits=4) -> str:
@@ -65,7 +66,10 @@ def fit_cmd(app: AppContext, run, method, output):
 def tune_cmd(app: AppContext, model, controller, output, map_file, ts, u_max, ms_max, protocol):
     """Tune a PID or PI^lambda D^mu on a model (valve -> position) for minimum ISE."""
     from pservo.analysis.tune import tune_model
+    from pservo.store.modelfile import resolve_model
 
+    if not resolve_model(model).tf.num:  # bad input first, before any progress line
+        raise BadInput(f"the model {model} is zero: the valve does not move the position, there is nothing to tune")
     app.err.print(f"tuning {controller} on {plain(model)} (sine, step, ramp, multistep; valve +-{u_max:g} V) ...")
     result, path, map_path = tune_model(model, controller, output, map_file, ts=ts, u_min=-u_max, u_max=u_max,
                                         protocol=protocol, ms_max=ms_max)

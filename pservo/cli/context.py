@@ -8,6 +8,8 @@ from pathlib import Path
 from rich.console import Console
 from rich.markup import escape
 
+from pservo.errors import BadInput
+
 
 @dataclass
 class AppContext:
@@ -25,6 +27,13 @@ class AppContext:
         # so the text from users and run files in them goes through :func:`plain`.
         self.err = Console(stderr=True, quiet=self.verbosity < 0)
         self.out = Console(highlight=False, soft_wrap=True, markup=False)
+
+
+def refuse_directory(spec, what: str) -> None:
+    """BadInput when a SPEC that may name a file (a controller, a model) names a
+    directory: otherwise it would be read as an expression ("unknown name")."""
+    if isinstance(spec, str) and spec.strip() and Path(spec.strip()).is_dir():
+        raise BadInput(f"{spec.strip()} is a directory, not {what}")
 
 
 def plain(value) -> str:

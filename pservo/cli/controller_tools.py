@@ -10,7 +10,7 @@ from pathlib import Path
 
 import click
 
-from pservo.cli.context import AppContext, plain
+from pservo.cli.context import AppContext, plain, refuse_directory
 
 
 @click.command("export-controller")
@@ -30,6 +30,7 @@ def export_controller(app: AppContext, controller: str, fmt: str, out_dir: Path,
     from pservo.controllers import load_controller
     from pservo.controllers.export_c import export_c
 
+    refuse_directory(controller, "a controller file or expression")
     ctrl = load_controller(controller, ts=ts)
     paths = export_c(ctrl, out_dir, name=name, precision=precision)
     desc = ctrl.describe()

@@ -18,7 +18,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from pservo.cli.context import AppContext, plain
+from pservo.cli.context import AppContext, plain, refuse_directory
 from pservo.errors import BadInput, PservoError
 
 FORMATS = ["table", "csv", "json"]
@@ -35,6 +35,7 @@ def _positive(name: str, value: float) -> float:
 def _controller_tf(spec: str):
     from pservo.controllers import load_controller
 
+    refuse_directory(spec, "a controller file or expression")
     return load_controller(spec).ideal_tf()
 
 
@@ -154,6 +155,7 @@ def bode_cmd(app: AppContext, system_spec: str, w_min: float, w_max: float, poin
     expression); with --ts also that of the controller's discrete implementation."""
     from pservo.store.modelfile import resolve_model
 
+    refuse_directory(system_spec, "a model or controller file or expression")
     _check_plot(plot)
     _positive("--w-min", w_min)
     _positive("--w-max", w_max)

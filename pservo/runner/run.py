@@ -135,7 +135,8 @@ def execute_plan(
             start = dev.read().position
             check_start(start, rig.limits)
             full = plan.with_approach(start)
-            check_plan(full.reference, rig.limits, "the approach to the start")
+            check_plan(full.reference, rig.limits,
+                       f"the {plan.kind} reference, with the approach to its start at {plan.start_m:.6g} m,")
             if full.n > MAX_SAMPLES:
                 raise BadInput(f"the run would record {full.n} samples, more than {MAX_SAMPLES} "
                                f"(the loop keeps them in memory): shorten it or use a longer --ts")
