@@ -278,3 +278,30 @@ def test_tune_a_zero_model_is_one_line(tmp_path):
     assert res.stderr.splitlines() == [f"pservo: error: the model {zero} is zero: the valve does not move the "
                                        "position, there is nothing to tune"], res.stderr
     assert not (tmp_path / "pid-tuned.toml").exists()
+
+
+def test_a_protocol_directory_is_said_to_be_one(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "adir").mkdir()
+    line = _one_error_line(_invoke("--runs", tmp_path / "runs", "track", "--ref", "sine", "--protocol", "adir"))
+    assert line == "pservo: error: adir is a directory, not a protocol file or a shipped protocol name"
+
+
+def test_a_reference_just_outside_the_soft_limits_says_by_how_much(tmp_path):
+    # sine about 0.3 m, amplitude 0.25 + 1e-4: 0.0499..0.5501 against 0.05..0.55
+    line = _one_error_line(_invoke("--runs", tmp_path / "runs", "track", "--ref", "sine", "--amplitude", "0.2501"))
+    assert "0.0499..0.5501 m" in line and "by 0.0001 m" in line
+
+
+def test_a_run_of_the_wrong_kind_is_named_with_its_article(tmp_path):
+    from pservo.analysis.fit import check_record
+
+    class Record:
+        path, kind, interrupted, status, reason = "r.h5", "identify-dft", False, "aborted", "Ctrl-C"
+
+    from pservo.errors import BadInput, RunFailed
+
+    with pytest.raises(BadInput, match="r.h5 is an identify-dft run; this needs an identify-step run"):
+        check_record(Record(), "identify-step")
+    with pytest.raises(RunFailed, match=r"r.h5 is an aborted run \(Ctrl-C\)"):
+        check_record(Record())

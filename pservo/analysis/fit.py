@@ -399,15 +399,19 @@ def valve_centre(record) -> float:
     return 5.0
 
 
+def _an(word: str) -> str:
+    return f"{'an' if word[:1] in 'aeiou' else 'a'} {word}"
+
+
 def check_record(record, kind: str | None = None) -> None:
     """BadInput for a run of another kind, RunFailed for an interrupted or failed one."""
     if kind is not None and record.kind != kind:
-        raise BadInput(f"{record.path} is a {record.kind or 'unknown'} run; this needs an {kind} run")
+        raise BadInput(f"{record.path} is {_an(record.kind or 'unknown')} run; this needs {_an(kind)} run")
     if record.interrupted:
         raise RunFailed(f"{record.path} is an interrupted run (its writer died): not analysed")
     if record.status != "complete":
         why = f" ({record.reason})" if record.reason else ""
-        raise RunFailed(f"{record.path} is a {record.status} run{why}: not analysed")
+        raise RunFailed(f"{record.path} is {_an(record.status)} run{why}: not analysed")
 
 
 #: Slack on the recorded ranges, as a fraction of their span (the final sample,

@@ -77,6 +77,8 @@ def _locate(spec: str | Path) -> tuple[str, Path]:
     if "/" not in text and "\\" not in text and not text.endswith(".toml"):
         path = protocols_dir() / f"{text}.toml"
         if not path.is_file():
+            if Path(text).is_dir():
+                raise BadInput(f"{text} is a directory, not a protocol file or a shipped protocol name")
             raise BadInput(f"unknown protocol {text!r}; shipped: {', '.join(shipped_protocols())}, or give a file path")
         return text, path
     path = Path(text)

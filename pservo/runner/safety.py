@@ -61,8 +61,9 @@ def check_plan(reference: np.ndarray, limits: SafetyLimits, what: str = "the ref
     lo, hi = float(reference.min()), float(reference.max())
     if lo < limits.position_min_m or hi > limits.position_max_m:
         raise BadInput(
-            f"{what} spans {lo:.4f}..{hi:.4f} m, outside the rig's soft limits "
-            f"{limits.position_min_m:g}..{limits.position_max_m:g} m; refused before moving"
+            f"{what} spans {lo:.6g}..{hi:.6g} m, outside the rig's soft limits "
+            f"{limits.position_min_m:g}..{limits.position_max_m:g} m by "
+            f"{max(limits.position_min_m - lo, hi - limits.position_max_m):.3g} m; refused before moving"
         )
     if reference.size > 1:
         jump = float(np.max(np.abs(np.diff(reference))))
