@@ -26,6 +26,12 @@ alone is more than 0.05 dB off: no room, no trim (``trim_range_db`` says so).
 The trim offsets the hold, not the discretisation, for one plant: it is worth
 it only against the plant the controller runs on.
 
+Refused (BadInput, so one line and exit 2 at the command line): a plant that
+does not parse, is not strictly proper or is zero; an ideal loop that is
+unstable (:func:`pservo.fractional.stability.is_stable`: there is nothing to
+match) or cannot be evaluated (absurd scales or orders); a sampled loop that
+diverges at the sample time.
+
 Method: the loop is linear (no output limits in the redesign), so with the
 controller's impulse response c (the real implementation run on a unit
 impulse) and the plant's exact ZOH pulse response p
@@ -142,11 +148,27 @@ def loop_match(params) -> LoopMatch:
 
 @lru_cache(maxsize=64)
 def _loop_match(params) -> LoopMatch:
+    from pservo.errors import RunFailed
+
+    text = params.implementation.loop_plant
+    try:
+        return _redesign(params)
+    except BadInput:
+        raise
+    except (RunFailed, ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
+        # a plant of absurd scale or orders: the ideal loop cannot be evaluated
+        raise BadInput(f"loop_plant {text!r}: the loop cannot be simulated ({' '.join(str(exc).split())})") from None
+
+
+def _redesign(params) -> LoopMatch:
     from pservo.controllers.sumofpowers import SumOfPowersController
+    from pservo.fractional.stability import is_stable
     from pservo.fractional.timeresp import step_response, zoh_pulse_response
 
     impl = params.implementation
     plant = parse_plant(impl.loop_plant)
+    if all(c == 0 for c, _ in plant.num):
+        raise BadInput(f"loop_plant {impl.loop_plant!r} is zero: there is no loop to match")
     ts = float(params.ts)
     n = min(int(round(impl.loop_t_end / ts)) + 1, MAX_SAMPLES)  # checked by Implementation.check
     plain = SumOfPowersController(
@@ -154,9 +176,13 @@ def _loop_match(params) -> LoopMatch:
     )
     t = ts * np.arange(n)
     ideal_loop = (plain.ideal_tf() * plant).feedback()
+    if not is_stable(ideal_loop):
+        raise BadInput(
+            f"loop_plant {impl.loop_plant!r}: the ideal loop C H / (1 + C H) is unstable: there is no loop to match"
+        )
     y_ideal = np.asarray(step_response(ideal_loop, t), dtype=float)
     if not np.all(np.isfinite(y_ideal)) or np.max(np.abs(y_ideal)) > 1e6:
-        raise BadInput(f"loop_plant {impl.loop_plant!r}: the ideal loop's step response is not finite; no redesign")
+        raise BadInput(f"loop_plant {impl.loop_plant!r}: the ideal loop's step response is not finite: no redesign")
     m = np.convolve(zoh_pulse_response(plant, n, ts), impulse_response(plain, n))[:n]
     r = np.ones(n)
 
