@@ -270,3 +270,18 @@ def test_udp_multicast_buses_on_one_port_hear_only_their_own_group():
     finally:
         a.shutdown()
         b.shutdown()
+
+
+def test_a_node_in_another_layout_is_named_as_such():
+    # the emulator serves the DBC rig; the device is given the CANopen rig on the same bus
+    from pservo.devices.can.emulator import Emulator
+
+    served = can_rig("dbc", "free")
+    other = with_can(can_rig("canopen", "free"), channel=served.raw["can"]["channel"], open_timeout_s=0.3)
+    emulator = Emulator(served, seed=1).start()
+    try:
+        with pytest.raises(DeviceError, match="frames arrive .* none is a sensor frame of this rig's layout") as exc:
+            open_can_device(other)
+        one_line(exc)
+    finally:
+        emulator.stop()

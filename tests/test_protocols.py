@@ -133,6 +133,7 @@ def test_track_bad_options(kwargs, message):
         ("kind = 'track'\nts = 0.001\ncontroller = '4'\nspeed = 3\n", "unknown key"),
         ("kind = 'track'\nts = 0.001\ncontroller = '4'\n[approach]\nspeed_m_s = 'fast'\nsettle_s = 0.5\n", "must be a number"),
         ("kind = 'track\n", "malformed"),
+        ("ts = 0.001\ncontroller = '4'\n", "missing key kind .this command needs kind = 'track'"),
     ],
 )
 def test_malformed_protocol_files(tmp_path, text, message):
@@ -158,3 +159,14 @@ def test_approach_ramps_then_settles():
     settle = round(plan.approach["settle_s"] / TS)
     assert np.all(full.reference[lead - settle : lead] == plan.start_m)
     assert full.description["test_window_samples"] == [lead, full.n]
+
+
+def test_an_empty_level_list_says_one_number(tmp_path):
+    from pservo.paths import protocols_dir
+
+    text = (protocols_dir() / "track.toml").read_text()
+    start = text.index("levels = [")
+    path = tmp_path / "p.toml"
+    path.write_text(text[:start] + "levels = []" + text[text.index("]", start) + 1 :])
+    with pytest.raises(BadInput, match=r"levels needs at least 1 number$"):
+        track_plan(load_protocol(path, "track"), "multistep")

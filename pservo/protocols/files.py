@@ -111,7 +111,7 @@ def numbers(table: dict, key: str, where: str, *, length: int | None = None, min
     if length is not None and len(value) != length:
         raise BadInput(f"{where}: {key} must have {length} numbers, not {len(value)}")
     if len(value) < min_length:
-        raise BadInput(f"{where}: {key} needs at least {min_length} numbers")
+        raise BadInput(f"{where}: {key} needs at least {min_length} number{'s' if min_length > 1 else ''}")
     if not all(math.isfinite(v) for v in value):
         raise BadInput(f"{where}: {key} must be finite numbers")
     return [float(v) for v in value]
@@ -133,6 +133,8 @@ def load_protocol(spec: str | Path | None, kind: str) -> ProtocolFile:
     name, path = _locate(spec if spec is not None else DEFAULT_PROTOCOLS[kind])
     data = read_toml(path, "protocol")
     where = f"protocol file {path}"
+    if "kind" not in data:
+        raise BadInput(f"{where}: missing key kind (this command needs kind = {kind!r})")
     if data.get("kind") != kind:
         raise BadInput(f"{where}: kind is {data.get('kind')!r}, this command needs {kind!r}")
     tables = _TABLES[kind]

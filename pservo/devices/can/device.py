@@ -121,7 +121,8 @@ class CanDevice(Device):
         self._fresh_tick = -1  # lockstep: tick of the latest fresh frame
         self._failure: str | None = None  # a bus failure already reported
         self._cmd_counter = 0
-        self.stats = {"frames": 0, "sensor_frames": 0, "ignored": 0, "malformed": 0, "stale": 0, "error_frames": 0}
+        self.stats = {"frames": 0, "sensor_frames": 0, "ignored": 0, "foreign": 0, "malformed": 0, "stale": 0,
+                      "error_frames": 0}  # foreign: ignored frames that are not our own ids echoed back
         self.node_state: int | None = None
         self._node_seen = -math.inf
         try:
@@ -142,8 +143,16 @@ class CanDevice(Device):
                 next_start = now + _START_RETRY_S
             remaining = min(deadline, next_start) - now if self.layout.has_start else deadline - now
             if now >= deadline:
+                where = f"{self.config.interface} {self.config.channel!r}"
+                if self.stats["foreign"] or self.stats["malformed"]:  # a node talks, in another layout
+                    raise DeviceError(
+                        f"frames arrive on {where} ({self.stats['foreign']} of other ids, {self.stats['malformed']} "
+                        f"malformed) but none is a sensor frame of this rig's layout within "
+                        f"{self.config.open_timeout_s:g} s: do the node (or `pservo emulate --rig`) and --rig "
+                        "describe the same frames?"
+                    )
                 raise DeviceError(
-                    f"no sensor frame from the CAN node on {self.config.interface} {self.config.channel!r} "
+                    f"no sensor frame from the CAN node on {where} "
                     f"within {self.config.open_timeout_s:g} s (is the rig or `pservo emulate` running?)"
                 )
             self._take(self._recv(max(0.0, remaining)))
@@ -209,6 +218,8 @@ class CanDevice(Device):
         got: Received | None = self.layout.classify(msg)
         if got is None or got.kind in ("command", "sync", "start"):  # others' frames, or our own echoed back
             self.stats["ignored"] += 1
+            if got is None:
+                self.stats["foreign"] += 1
             return
         if got.kind == "bus_off":
             self.stats["error_frames"] += 1
