@@ -123,11 +123,28 @@ def report_cmd(app: AppContext, runs, fmt, figures):
               help="File to write (default: the run's name with .csv or .mat).")
 @click.pass_obj
 def export_cmd(app: AppContext, run, fmt, output):
-    """Export a run's signals and metadata (csv, or .mat for MATLAB)."""
-    from pservo.analysis.export import export_run
+    """Export a run's signals, events and metadata (csv, or .mat for MATLAB); print each path written.
 
-    path = export_run(run, fmt, output)
-    app.out.print(str(path))
+    \b
+    csv: NAME.csv, the header row first, then "# key: value" metadata lines
+      (attributes, interrupted, metrics.*, metric_units.*, units.*), then the
+      samples; and NAME-events.csv with columns t,code,text (CSV quoting).
+      Read with numpy.genfromtxt(path, delimiter=",", names=True, comments="#")
+      or pandas.read_csv(path, comment="#"); the events with pandas.read_csv.
+    mat: structs signals, events (t; code and text cell arrays), metrics,
+      metric_units, attrs (numbers stay numbers; protocol, device... as JSON
+      text; interrupted logical), units. MATLAB: s = load("NAME.mat").
+
+    A run whose file still says running (its writer died) is exported as
+    recorded, with interrupted: true and a warning on stderr.
+    """
+    from pservo.analysis.export import export_files
+
+    paths, record = export_files(run, fmt, output)
+    if record.interrupted:
+        click.echo(f"pservo: warning: {run} is an interrupted run (its writer died): exported as recorded", err=True)
+    for path in paths:
+        click.echo(str(path))
 
 
 @click.command("demo")
