@@ -104,3 +104,50 @@ def test_duration_is_the_recorded_time_of_runs_that_are_not_complete(tmp_path):
     (sim,) = [t for t in report.tables(rows[1:4]) if t.title.startswith("Simulation")]
     assert sim.rows[0][-1] == "0.1"  # "time (s)" of a row of stopped runs
     assert "duration" in report.__doc__ and "recorded" in report.__doc__
+
+
+# QA: runs of different tests (duration, frequency...) were averaged into one cell
+def _sine(tmp, ise, duration=4.0, frequency=0.5, controller="pid-study", ts=0.001, device=None):
+    device = device or {"kind": "model", "model": "H"}
+    protocol = {"ref": "sine", "controller": controller, "amplitude_m": 0.129, "offset_m": 0.3,
+                "frequency_hz": frequency, "duration_s": duration, "ts": ts}
+    rf = RunFile.create(tmp, "track", device=device, rig={}, protocol=protocol, controller={"type": "pid"},
+                        seed=1, attrs={"ref": "sine", "ts": ts, "test_window_s": [1.0, 1.0 + duration]})
+    n = 11
+    rf.append(np.vstack([np.arange(n) * 1e-3] + [np.full(n, 0.3)] * 3 + [np.full(n, np.nan)] * 3))
+    rf.set_metrics({"ise": ise})
+    rf.close("complete")
+    return rf.path
+
+
+def test_runs_of_different_tests_are_never_averaged(tmp_path):
+    paths = [_sine(tmp_path, 1e-3, duration=4), _sine(tmp_path, 4e-3, duration=14),
+             _sine(tmp_path, 3e-2, duration=4, frequency=2), _sine(tmp_path, 3e-3, duration=4),
+             _sine(tmp_path, 9e-3, duration=4, controller="fopid-study")]
+    (sim,) = report.tables(report.rows_of(paths))
+    assert [r[0] for r in sim.rows] == ["sine 0.5 Hz 4 s", "sine 0.5 Hz 14 s", "sine 2 Hz 4 s"]
+    assert sim.columns == ["reference", "H + fopid-study", "H + pid-study", "time (s)"]
+    assert sim.rows[0][1:] == ["0.009", "0.002 (n=2)", "4"]  # the same test: averaged
+    assert sim.rows[1][1:] == ["-", "0.004", "14"] and sim.rows[2][1:] == ["-", "0.03", "4"]
+    assert sim.values[("sine 0.5 Hz 14 s", "H + pid-study")] == pytest.approx(4e-3)
+
+
+def test_rows_are_labelled_by_what_differs(tmp_path):
+    sim = {"kind": "sim"}
+    paths = [_sine(tmp_path, 1e-3, ts=0.001, device=sim), _sine(tmp_path, 2e-3, ts=0.002, device=sim)]
+    (rig,) = report.tables(report.rows_of(paths))
+    assert [r[0] for r in rig.rows] == ["sine ts 0.001 s", "sine ts 0.002 s"]
+    one = report.tables(report.rows_of(paths[:1]))[0]
+    assert [r[0] for r in one.rows] == ["sine"]  # one test per reference: the plain name, as before
+
+
+def test_cli_report_table_splits_the_rows(tmp_path):
+    from click.testing import CliRunner
+
+    from pservo.cli.main import cli
+
+    paths = [_sine(tmp_path, 1e-3, duration=4), _sine(tmp_path, 4e-3, duration=14),
+             _sine(tmp_path, 3e-2, duration=4, frequency=2)]
+    res = CliRunner().invoke(cli, ["report", *map(str, paths)])
+    assert res.exit_code == 0, res.output
+    assert "n=3" not in res.output and "sine 0.5 Hz 14 s" in res.output and "sine 2 Hz 4 s" in res.output

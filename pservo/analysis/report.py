@@ -9,6 +9,14 @@ into tables (:func:`tables`):
   controllers as columns, and which controller had the lowest ISE;
 - every other run (warm-up, identification): one line each.
 
+Runs are compared only when they ran the same test: a row of a track table
+is one reference *and* one set of its parameters (amplitude, offset, frequency,
+levels, test duration, sample time: the run's ``protocol`` attribute), a
+column one plant and controller. When runs of one reference differ in these,
+each set gets its own row, labelled by what differs (``sine 0.5 Hz 14 s``,
+``sine 2 Hz 4 s``); the usual case, one set per reference, keeps the plain
+reference name.
+
 A cell holds the mean ISE of the *complete* runs that fall in it (and their
 count when more than one); interrupted, aborted or failed runs are shown by
 their status and never averaged in.
@@ -82,6 +90,51 @@ def reference_label(record) -> str | None:
     return str(ref) if ref else None
 
 
+#: The protocol's parameters that make two track runs comparable: (key, label format).
+REF_PARAMS = (
+    ("amplitude_m", "amplitude {} m"),
+    ("offset_m", "offset {} m"),
+    ("frequency_hz", "{} Hz"),
+    ("levels", "levels {}"),
+    ("duration_s", "{} s"),
+    ("ts", "ts {} s"),
+)
+
+
+def _param_value(value):
+    if isinstance(value, bool) or value is None:
+        return value
+    if isinstance(value, (int, float)):
+        return float(value)
+    if isinstance(value, (list, tuple)):
+        return tuple(_param_value(v) for v in value)
+    return str(value)
+
+
+def reference_params(record) -> tuple:
+    """The reference's parameters of a track run (see :data:`REF_PARAMS`), from its
+    ``protocol`` attribute (``ts`` also from the root attribute); None where not recorded."""
+    protocol = record.attrs.get("protocol")
+    protocol = protocol if isinstance(protocol, dict) else {}
+    out = []
+    for key, _ in REF_PARAMS:
+        value = protocol.get(key)
+        if value is None and key == "ts":
+            value = record.attrs.get("ts")
+        out.append(_param_value(value))
+    return tuple(out)
+
+
+def _fmt_param(value) -> str:
+    if value is None:
+        return "?"
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    if isinstance(value, tuple):
+        return "[" + " ".join(_fmt_param(v) for v in value) + "]"
+    return str(value)
+
+
 def _duration(record) -> float | None:
     """See the module doc: the test window of a complete run, the recorded time of any other."""
     w = record.attrs.get("test_window_s")
@@ -117,6 +170,7 @@ def run_row(record) -> dict:
         "max_abs_error": _finite_or_none(m.get("max_abs_error")),
         "duration": _duration(record),
         "reason": record.reason or None,
+        "ref_params": reference_params(record) if track else None,
     }
 
 
@@ -145,17 +199,41 @@ def _ref_key(ref):
     return (REF_ORDER.index(ref) if ref in REF_ORDER else len(REF_ORDER), str(ref))
 
 
+def _sortable(params: tuple) -> tuple:
+    return tuple((v is None, repr(type(v)), v if v is not None else 0) for v in params)
+
+
+def _reference_rows(rows: list[dict]) -> list[tuple[str, object, tuple]]:
+    """(label, ref, params) of each row of a track table: one per reference and
+    set of its parameters, in the paper's order; see the module doc for the labels."""
+    out = []
+    for ref in sorted({r["ref"] for r in rows}, key=_ref_key):
+        sets = sorted({r.get("ref_params") or () for r in rows if r["ref"] == ref}, key=_sortable)
+        if len(sets) == 1:
+            out.append((str(ref), ref, sets[0]))
+            continue
+        width = max(len(p) for p in sets)
+        sets_full = [tuple(p) + (None,) * (width - len(p)) for p in sets]
+        differ = [i for i in range(width) if len({p[i] for p in sets_full}) > 1]
+        for params, full in zip(sets, sets_full):
+            parts = [REF_PARAMS[i][1].format(_fmt_param(full[i])) if i < len(REF_PARAMS) else _fmt_param(full[i])
+                     for i in differ]
+            out.append((" ".join([str(ref)] + parts), ref, params))
+    return out
+
+
 def _track_table(title: str, rows: list[dict], column_of, winner: bool) -> Table:
     columns = sorted({column_of(r) for r in rows})
-    refs = sorted({r["ref"] for r in rows}, key=_ref_key)
     header = ["reference"] + columns + ["time (s)"] + (["lowest ISE"] if winner and len(columns) > 1 else [])
     out_rows, values = [], {}
-    for ref in refs:
-        line = [str(ref)]
+    for ref_label, ref_name, params in _reference_rows(rows):
+        ref = ref_label
+        line = [ref_label]
         best, best_col = None, None
         durations = []
         for col in columns:
-            cell_rows = [r for r in rows if r["ref"] == ref and column_of(r) == col]
+            cell_rows = [r for r in rows if r["ref"] == ref_name and (r.get("ref_params") or ()) == params
+                         and column_of(r) == col]
             text, mean = _cell(cell_rows)
             line.append(text)
             durations += [r["duration"] for r in cell_rows if r["duration"] is not None]
