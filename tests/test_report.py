@@ -151,3 +151,20 @@ def test_cli_report_table_splits_the_rows(tmp_path):
     res = CliRunner().invoke(cli, ["report", *map(str, paths)])
     assert res.exit_code == 0, res.output
     assert "n=3" not in res.output and "sine 0.5 Hz 14 s" in res.output and "sine 2 Hz 4 s" in res.output
+
+
+# QA: warm-up runs had no figure ("0 figure(s)")
+def test_warmup_run_gets_a_figure(tmp_path):
+    from click.testing import CliRunner
+
+    from pservo.cli.main import cli
+
+    runs = tmp_path / "runs"
+    res = CliRunner().invoke(cli, ["--device", "model:H", "--runs", str(runs), "-q", "warmup", "--moves", "2"])
+    assert res.exit_code == 0, res.output
+    (warmup,) = runs.glob("*warmup.h5")
+    res = CliRunner().invoke(cli, ["report", str(warmup), "--figures", str(tmp_path / "fig")])
+    assert res.exit_code == 0, res.output
+    assert "1 figure(s)" in res.stderr
+    (png,) = (tmp_path / "fig").glob("*.png")
+    assert png.name == f"{warmup.stem}-moves.png" and png.stat().st_size > 1000

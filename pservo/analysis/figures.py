@@ -2,6 +2,8 @@
 
 - :func:`track_figure`: reference and position, error, valve command of a
   track run (the paper's Figs. 7-13);
+- :func:`warmup_figure`: position and reference, valve command of a warm-up
+  run, its moves marked;
 - :func:`step_fit_figure`: a step record and the fitted G(s) (Fig. 5);
 - :func:`bode_figure`: measured harmonics Y_k / U_k and the fitted models;
 - :func:`ise_map_figure`: ISE over the lambda-mu plane (Fig. 6);
@@ -68,6 +70,30 @@ def track_figure(record, path) -> Path:
     return _save(fig, path)
 
 
+def warmup_figure(record, path) -> Path:
+    """Position and reference vs time, valve vs time of a warm-up run; each move's start marked."""
+    plt = _plt()
+    s = record.signals
+    t, r, y, v = s["t"], s["reference"], s["position"], s["valve"]
+    fig, ax = plt.subplots(2, 1, sharex=True, figsize=(8, 5.5))
+    ax[0].plot(t, r, "k--", lw=1, label="reference")
+    ax[0].plot(t, y, lw=1.2, label="position")
+    ax[0].set_ylabel("position (m)")
+    ax[0].legend(loc="best")
+    ax[1].plot(t, v, lw=1)
+    ax[1].set_ylabel("valve (V)")
+    ax[1].set_xlabel("t (s)")
+    moves = [e[0] for e in record.events_with("move")]
+    for a in ax:
+        for tm in moves:
+            a.axvline(tm, color="0.75", lw=0.8, zorder=0)
+        a.grid(True, alpha=0.3)
+    title = f"warm-up: {Path(record.path).name} ({record.status_text}), {len(moves)} move(s)"
+    ax[0].set_title(title, fontsize=9)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
 def step_fit_figure(t, reference, position, yhat, fit_percent, expression, path) -> Path:
     plt = _plt()
     fig, ax = plt.subplots(figsize=(8, 4))
@@ -130,7 +156,7 @@ def ise_map_figure(lam, mu, values, path, best=None) -> Path:
 
 
 def report_figures(paths, out_dir, fits: dict | None = None) -> list[Path]:
-    """Every figure that applies to the runs: track plots, step fits, Bode of the DFT fits.
+    """Every figure that applies to the runs: track and warm-up plots, step fits, Bode of the DFT fits.
 
     ``fits``: run path -> fit results already made (pservo.analysis.fit.fit_run),
     used instead of fitting again. Identification runs that cannot be fitted
@@ -150,6 +176,8 @@ def report_figures(paths, out_dir, fits: dict | None = None) -> list[Path]:
             plant = plant_label(record).replace("model:", "")
             name = re.sub(r"[^A-Za-z0-9._+-]", "_", f"{stem}-{reference_label(record)}-{plant}-{controller_label(record)}")
             written.append(track_figure(record, out_dir / f"{name}.png"))
+        elif record.kind == "warmup" and len(record.signals.get("t", ())) > 1:
+            written.append(warmup_figure(record, out_dir / f"{stem}-moves.png"))
         elif record.kind == "identify-step":
             done = {f.method: f for f in (fits or {}).get(Path(p), [])}
             try:

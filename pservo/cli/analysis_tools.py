@@ -90,7 +90,7 @@ def tune_cmd(app: AppContext, model, controller, output, map_file, ts, u_max, ms
 @click.argument("runs", nargs=-1, required=True, type=click.Path(exists=True, dir_okay=False, path_type=Path))
 @click.option("--format", "fmt", type=click.Choice(["table", "json", "csv"]), default="table", show_default=True)
 @click.option("--figures", type=click.Path(file_okay=False, path_type=Path),
-              help="Folder for figures: track runs, step fit, Bode of the DFT fits (PNG).")
+              help="Folder for figures: track and warm-up runs, step fit, Bode of the DFT fits (PNG).")
 @click.pass_obj
 def report_cmd(app: AppContext, runs, fmt, figures):
     """Tables of runs in the paper's Table 1 layout (ISE per reference and controller)."""
