@@ -68,7 +68,7 @@ def test_rig_table_names_the_lower_ise_and_json_keys(tmp_path):
     assert [set(d) for d in data] == [set(report.ROW_KEYS)] * 4
     assert data[0]["ise"] == pytest.approx(7e-5) and data[0]["duration"] == pytest.approx(1.4)
     assert data[2]["status"] == "failed" and data[2]["ise"] is None
-    assert data[3]["ref"] is None and data[3]["controller"] is None
+    assert data[3]["ref"] is None and data[3]["controller"] == "pid"  # the loop the warm-up ran
     csv_lines = report.to_csv(rows).splitlines()
     assert csv_lines[0] == ",".join(report.ROW_KEYS) and len(csv_lines) == 5
 
@@ -168,3 +168,26 @@ def test_warmup_run_gets_a_figure(tmp_path):
     assert "1 figure(s)" in res.stderr
     (png,) = (tmp_path / "fig").glob("*.png")
     assert png.name == f"{warmup.stem}-moves.png" and png.stat().st_size > 1000
+
+
+# QA: identify (and warm-up) runs showed controller null although they ran a P loop ("4")
+@pytest.mark.parametrize("kind", ["identify-step", "identify-dft", "warmup"])
+def test_identify_runs_report_the_controller_they_ran(tmp_path, kind):
+    rf = RunFile.create(tmp_path, kind, device={"kind": "model", "model": "H"}, rig={},
+                        protocol={"kind": kind, "controller": "4"},
+                        controller={"description": "4", "expression": "4.0", "kp": 4.0, "type": "pid"}, seed=1)
+    n = 11
+    rf.append(np.vstack([np.arange(n) * 1e-3] + [np.full(n, 0.3)] * 3 + [np.full(n, np.nan)] * 3))
+    rf.close("complete")
+    rows = report.rows_of([rf.path])
+    assert json.loads(report.to_json(rows))[0]["controller"] == "4"
+    lines = report.to_csv(rows).splitlines()
+    row = dict(zip(lines[0].split(","), lines[1].split(",")))
+    assert row["controller"] == "4" and row["kind"] == kind
+
+
+def test_a_run_without_a_controller_reports_null(tmp_path):
+    rf = RunFile.create(tmp_path, "identify-step", device={"kind": "sim"}, rig={}, protocol={}, controller={},
+                        seed=1)
+    rf.close("complete")
+    assert json.loads(report.to_json(report.rows_of([rf.path])))[0]["controller"] is None

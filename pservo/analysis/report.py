@@ -81,6 +81,18 @@ def controller_label(record) -> str:
     return str(c) if c else "?"
 
 
+def _controller_of(record) -> str | None:
+    """The controller a run ran (every kind closes a loop: track, warm-up and the
+    identifications' P loop); None for a run whose file names none."""
+    protocol = record.attrs.get("protocol")
+    spec = protocol.get("controller") if isinstance(protocol, dict) else None
+    c = record.attrs.get("controller")
+    if record.kind == "track" or (isinstance(spec, str) and spec) or (isinstance(c, dict) and c) or \
+            (isinstance(c, str) and c):
+        return controller_label(record)
+    return None
+
+
 def reference_label(record) -> str | None:
     if record.kind != "track":
         return None
@@ -164,7 +176,7 @@ def run_row(record) -> dict:
         "status": status,
         "ref": reference_label(record),
         "plant": plant_label(record),
-        "controller": controller_label(record) if record.kind in ("track",) else None,
+        "controller": _controller_of(record),
         "ise": _finite_or_none(m.get("ise")),
         "iae": _finite_or_none(m.get("iae")),
         "max_abs_error": _finite_or_none(m.get("max_abs_error")),
