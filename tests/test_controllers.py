@@ -442,3 +442,39 @@ def test_a_terms_file_with_pid_gains_too_is_bad_input(tmp_path):
         load_controller_file(path)
     path.write_text('type = "terms"\nterms = [[1.0, 0.0], [0.5, -0.5]]\n')
     assert load_controller_file(path).ideal_tf().freqresp(np.array([1.0]))[0] == pytest.approx(1.0 + 0.5 * 1j ** -0.5)
+
+
+def test_pid_derivative_has_the_ideal_gain_at_low_frequency():
+    # Tustin of w_f s/(s + w_f) prewarped at w_f made the derivative K ts/2 =
+    # 1000/tan(0.5) * 0.0005 = 0.915 low at every frequency in the band
+    c = SumOfPowersController(ControllerParams(type="pid", kp=0.0, ki=0.0, kd=1.0))
+    w = np.array([0.1, 1.0])
+    h = c.discrete_freqresp(w)
+    assert np.all(np.abs(np.abs(h) / w - 1) < 1e-4)
+    assert np.all(np.abs(np.angle(h / (1j * w))) < 1.1 * w / 1000.0)  # the filter's lag w / w_f
+
+
+def test_pid_derivative_is_scipy_bilinear_of_the_filtered_derivative_without_prewarp():
+    ts, wf, kd = 1e-3, 1000.0, 0.0216
+    c = SumOfPowersController(ControllerParams(type="pid", kp=0.0, ki=0.0, kd=kd, **WIDE))
+    bz, az = sig.bilinear([kd * wf, 0.0], [1.0, wf], 1.0 / ts)
+    w = np.logspace(-1, math.log10(0.99 * math.pi / ts), 60)
+    expected = sig.freqz(bz, az, worN=w * ts)[1]
+    assert np.max(np.abs(c.discrete_freqresp(w) / expected - 1)) < 1e-9
+    # and the time domain: the same filter's response to a random sequence
+    x = np.random.default_rng(3).normal(size=500)
+    assert np.allclose(run(c, x), sig.lfilter(bz, az, x), rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("method", ["oustaloup", "refined-oustaloup"])
+def test_oustaloup_orders_above_one_have_the_ideal_gain_at_the_band_centre(method):
+    # the integer part's differentiator was prewarped at pi/(2 ts): pi/4 (-2.1 dB)
+    # low across the band. Left: the fractional part's prewarp at w_high, a
+    # frequency scale K ts/2 = 0.9925 that costs (K ts/2)^0.134 = 0.999 (0.009 dB)
+    impl = Implementation(method=method, order=9, w_low=0.1, w_high=300.0)
+    c = SumOfPowersController(ControllerParams(type="fopid", kp=0.0, ki=0.0, lam=0.5, kd=1.0, mu=1.134, implementation=impl))
+    wc = math.sqrt(0.1 * 300.0)
+    ratio = c.discrete_freqresp(np.array([wc]))[0] / (1j * wc) ** 1.134
+    k = 300.0 / math.tan(300.0 * 1e-3 / 2)
+    assert abs(ratio) == pytest.approx((k * 1e-3 / 2) ** 0.134, rel=1e-4)
+    assert abs(abs(ratio) - 1) < 2e-3

@@ -18,23 +18,27 @@ Methods (``[implementation] method``):
   tolerances 0.02 dB / 0.2 deg, cap 4): s^1.134 with 8 states within
   0.016 dB / 0.19 deg, s^-0.011 with 5 states within 0.011 dB / 0.035 deg;
   the paper's whole C_FO(z) within 0.014 dB / 0.19 deg of C_FO(jw), against
-  2.3 dB / 16 deg for Oustaloup and 0.15 dB / 9.8 deg for Grunwald-Letnikov
-  (bench/controller.py). The cap trades accuracy for noise: cap 2 gives
-  0.035 dB / 0.39 deg and 38 % less noise gain.
+  0.29 dB / 17 deg for Oustaloup (order 9; refined 0.19 dB / 13 deg) and
+  0.15 dB / 9.8 deg for Grunwald-Letnikov (bench/controller.py). The cap
+  trades accuracy for noise: cap 2 gives 0.035 dB / 0.39 deg and 38 % less
+  noise gain.
 * ``oustaloup`` / ``refined-oustaloup``: the continuous approximation over
   [w_low, w_high] with ``order`` zero/pole pairs (refined: + 2), mapped by
   Tustin prewarped at w_high. The integer part of an order in (1, 2) is a
-  Tustin differentiator w_f s / (s + w_f), w_f = ``derivative_filter`` or, when
-  that is 0, min(10 w_high, pi / (2 ts)). Oustaloup's edge errors (about half
-  the phase at the band edges) make these the less accurate choices.
+  Tustin differentiator w_f s / (s + w_f), not prewarped (exact as w -> 0),
+  w_f = ``derivative_filter`` or, when that is 0, min(10 w_high, pi / (2 ts)).
+  Oustaloup's edge errors (about half the phase at the band edges) make these
+  the less accurate choices.
 * ``grunwald-letnikov``: y_n = ts^-a sum_{j=0}^{L} w_j x_{n-j},
   w_0 = 1, w_j = w_{j-1} (1 - (a + 1)/j) (Podlubny 1999, ch. 7), first order in
   ts; ``memory`` = L samples (short-memory principle), 0 = full memory (cost
   grows with every sample: shown in the bench to say why it is not used).
 * ``tustin`` (pid, its default): trapezoidal integral and Tustin of
-  Kd w_f s / (s + w_f), w_f = ``derivative_filter`` (default 1000 rad/s:
-  0.56 dB / 10 deg off the ideal PID at 300 rad/s, 3 states). A pid may also
-  use ``fit`` for its derivative (within 0.05 dB / 0.3 deg on the band).
+  Kd w_f s / (s + w_f) without prewarping (exact as w -> 0),
+  w_f = ``derivative_filter`` (default 1000 rad/s: 0.95 dB / 8.8 deg off the
+  ideal PID at 300 rad/s, the filter's own 0.92 dB / 8.9 deg in continuous
+  time, 3 states). A pid may also use ``fit`` for its derivative (within
+  0.05 dB / 0.3 deg on the band).
 
 Realisation: a cascade of first-order sections (the real-root special case
 of second-order sections) in the scaled form
@@ -113,12 +117,19 @@ def _sections_from(approx: RationalApprox) -> tuple[tuple[float, ...], tuple[flo
 
 
 def _rolloff(ts: float, w_f: float, differentiate: bool) -> RationalApprox:
-    """Tustin of w_f/(s + w_f) (or w_f s/(s + w_f)), prewarped at w_f."""
+    """Tustin of w_f/(s + w_f), prewarped at w_f (its DC gain is 1 either way),
+    or of the differentiator w_f s/(s + w_f) without prewarping.
+
+    The bilinear map with K = w0/tan(w0 ts/2) gives K (1 - z^-1)/(1 + z^-1) ->
+    jw K ts/2 as w -> 0: prewarped, the derivative would be K ts/2 low at every
+    frequency in the band (0.915 for w_f = 1000 rad/s at 1 ms, pi/4 at
+    pi/(2 ts)). With K = 2/ts it tends to jw exactly.
+    """
     target = FOTF.s_power(1.0) if differentiate else FOTF.constant(1.0)
     zeros = [0.0] if differentiate else []
     top = min(w_f, 0.9 * math.pi / ts)
     cont = RationalApprox(zeros, [-w_f], w_f, target, top / 100, top, "first-order roll-off")
-    return tustin(cont, ts, top)
+    return tustin(cont, ts) if differentiate else tustin(cont, ts, top)
 
 
 def _fewest_states_fit(a: float, ts: float, impl: Implementation) -> RationalApprox:
