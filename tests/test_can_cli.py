@@ -8,6 +8,7 @@ import json
 import os
 import random
 import re
+from pathlib import Path
 import signal
 import subprocess
 import sys
@@ -143,7 +144,13 @@ def test_track_over_can_to_a_separate_emulator_process(tmp_path):
     protocol = tmp_path / "track.toml"
     protocol.write_text('kind = "track"\nts = 0.001\ncontroller = "4"\n[approach]\nspeed_m_s = 0.2\nsettle_s = 0.01\n'
                         '[step]\noffset_m = 0.3\namplitude_m = 0.05\nduration_s = 0.5\n')
-    with EmulatorProcess(udp_rig(tmp_path, "dbc"), seed=4) as emulator:
+    rig = Path(udp_rig(tmp_path, "dbc"))
+    # two processes on 2 cores: a loaded machine may starve the sensor for 50 ms; what
+    # is tested here is the path, not the watchdog (tests/test_emulator_faults.py is)
+    text, n = re.subn(r"^watchdog_s = .*$", "watchdog_s = 0.5", rig.read_text(), count=1, flags=re.M)
+    assert n == 1
+    rig.write_text(text)
+    with EmulatorProcess(str(rig), seed=4) as emulator:
         result = run_track("step", device="can", rig_path=emulator.rig_path, runs_dir=tmp_path / "runs", seed=4, protocol=protocol)
     assert result.status == "complete", result.reason
     # P loop 4 V/m on the sim: t63 about 0.12 s, so after 0.5 s the 5 cm step is mostly done
