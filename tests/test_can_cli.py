@@ -8,11 +8,11 @@ import json
 import os
 import random
 import re
-from pathlib import Path
 import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
