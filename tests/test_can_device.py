@@ -161,3 +161,53 @@ def test_lockstep_step_is_exposed_for_the_loop_to_match():
     for mode, expected in (("lockstep", 0.001), ("free", None)):
         with served(can_rig("dbc", mode), plant=RampPlant()) as (_, device):
             assert device.lockstep_step_s == expected
+
+
+@pytest.mark.parametrize("layout", ["dbc", "canopen"])
+def test_a_second_master_on_the_rig_fails_the_device(layout):
+    # two clients driving one rig (QA: both runs completed on contaminated data)
+    from pservo.devices.can.device import CanDevice
+    from pservo.errors import DeviceError
+
+    rig = can_rig(layout, "free")
+    with served(rig, plant=RampPlant()) as (emulator, device):
+        device.command(CENTRE)
+        device.read()
+        assert device.stats["other_master"] == 0  # our own frames (echoed or not) are ours
+        second = CanDevice(parse_can_section(rig.raw, rig.path), rig.valve, rig=rig)
+        try:
+            with pytest.raises(DeviceError, match="another client is commanding this rig"):
+                for k in range(50):
+                    second.command(CENTRE + 0.01 * (k + 1))
+                    device.command(CENTRE - 0.01 * (k + 1))
+                    time.sleep(0.002)
+                    device.read()
+        finally:
+            second.close()
+        assert device.stats["other_master"] >= 3
+
+
+def test_a_client_that_finds_another_master_sends_nothing_more():
+    from pservo.devices.can.device import CanDevice
+    from pservo.errors import DeviceError
+
+    rig = can_rig("dbc", "free")
+    with served(rig, plant=RampPlant()) as (emulator, device):
+        listener = can.Bus(interface="virtual", channel=rig.raw["can"]["channel"])
+        second = CanDevice(parse_can_section(rig.raw, rig.path), rig.valve, rig=rig)
+        try:
+            with pytest.raises(DeviceError, match="another client"):
+                for k in range(50):
+                    device.command(CENTRE + 0.01)
+                    time.sleep(0.002)
+                    second.read()
+            while listener.recv(0.0) is not None:  # what was on the bus until now
+                pass
+            second.close()  # would centre the valve: it must not, the first client drives
+            command_id = make_layout(parse_can_section(rig.raw, rig.path)).frame_ids()["command"]
+            frames = []
+            while (msg := listener.recv(0.05)) is not None:
+                frames.append(msg)
+        finally:
+            listener.shutdown()
+        assert not [m for m in frames if m.arbitration_id == command_id]

@@ -20,6 +20,14 @@ every 50 ms, and waits up to ``open_timeout_s`` for the first sensor frame:
 DeviceError if none comes. A lockstep tick whose answer is lost costs
 ``reply_timeout_s`` of wall time, so keep it short where frames may be lost.
 
+Another master on the bus (a second pservo driving the same rig) is caught by
+its command or SYNC frames: any frame of those ids whose bytes are not among
+the last ``_SENT_KEPT`` we sent (echoes of ours are) counts, and
+``_OTHER_MASTER_FRAMES`` of them fail the device (DeviceError: the run stops
+as failed). From then on this client sends nothing, not even the centre
+command: the other master is driving the valve, and a second voice would
+fight it.
+
 Only frames with the layout's ids are used; others are ignored (counted). A
 bus-off error frame (SocketCAN's CAN_ERR_BUSOFF) or a failing send raises
 DeviceError. The valve-centre command is sent on every close (the base class's
@@ -30,6 +38,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import Counter, deque
 
 import can
 
@@ -40,6 +49,8 @@ from pservo.errors import BadInput, DeviceError
 
 _START_RETRY_S = 0.05  # start request repeated this often while the node has not answered
 _DRAIN_MAX = 10_000  # frames taken off the bus per read at most (a flood cannot hang the loop)
+_SENT_KEPT = 512  # our latest command/SYNC frames remembered, to recognise their echoes
+_OTHER_MASTER_FRAMES = 3  # frames of another master that fail the device
 
 
 # Linux socket options (linux/in.h, linux/in6.h): with them at 0 a socket bound to
@@ -110,6 +121,11 @@ class CanDevice(Device):
         # our own frames, which udp_multicast (and a loopback interface) hands back to us:
         # dropped before decoding (a few us each, one per tick)
         self._own_ids = self.layout.ids_of("command", "sync", "start")
+        self._yielded = False  # another master drives the rig: this client sends nothing more
+        self._master_ids = self.layout.ids_of("command", "sync")
+        # the command and SYNC frames we sent lately, to tell their echoes from another master's
+        self._sent: deque[tuple[int, bytes]] = deque()
+        self._sent_count: Counter = Counter()
         self._own_bus = bus is None
         self._bus = bus if bus is not None else open_bus(config)
         self._ts = config.sample_time_s
@@ -122,7 +138,8 @@ class CanDevice(Device):
         self._failure: str | None = None  # a bus failure already reported
         self._cmd_counter = 0
         self.stats = {"frames": 0, "sensor_frames": 0, "ignored": 0, "foreign": 0, "malformed": 0, "stale": 0,
-                      "error_frames": 0}  # foreign: ignored frames that are not our own ids echoed back
+                      "error_frames": 0, "other_master": 0}
+        # foreign: ignored frames of other ids; other_master: command/SYNC frames we did not send
         self.node_state: int | None = None
         self._node_seen = -math.inf
         try:
@@ -160,11 +177,13 @@ class CanDevice(Device):
         self._fresh_tick = 0
 
     def _abandon(self) -> None:
-        """Opening failed: still send the centre command, then release the bus."""
-        try:
-            self._bus.send(self.layout.command_frame(self.valve.centre_v), timeout=self.config.command_timeout_s)
-        except Exception:  # the bus may be the reason we are here
-            pass
+        """Opening failed: still send the centre command (unless another master
+        drives the rig), then release the bus."""
+        if not self._yielded:
+            try:
+                self._bus.send(self.layout.command_frame(self.valve.centre_v), timeout=self.config.command_timeout_s)
+            except Exception:  # the bus may be the reason we are here
+                pass
         self._closed = True
         self._close()
 
@@ -184,6 +203,15 @@ class CanDevice(Device):
 
     # bus I/O --------------------------------------------------------------------
     def _send(self, msg: can.Message) -> None:
+        if msg.arbitration_id in self._master_ids:
+            key = (msg.arbitration_id, bytes(msg.data))
+            self._sent.append(key)
+            self._sent_count[key] += 1
+            if len(self._sent) > _SENT_KEPT:
+                old = self._sent.popleft()
+                self._sent_count[old] -= 1
+                if not self._sent_count[old]:
+                    del self._sent_count[old]
         try:
             # A send blocked longer than the node's command timeout is a failed bus:
             # by then the node has centred the valve by itself.
@@ -214,6 +242,8 @@ class CanDevice(Device):
         self.stats["frames"] += 1
         if msg.arbitration_id in self._own_ids and not msg.is_error_frame:
             self.stats["ignored"] += 1  # our own frame echoed back (or the same id in the other format)
+            if msg.arbitration_id in self._master_ids and (msg.arbitration_id, bytes(msg.data)) not in self._sent_count:
+                self._other_master()
             return
         got: Received | None = self.layout.classify(msg)
         if got is None or got.kind in ("command", "sync", "start"):  # others' frames, or our own echoed back
@@ -245,6 +275,16 @@ class CanDevice(Device):
         self._have = True
         self._last_fresh = self._arrival(msg)
         self.stats["sensor_frames"] += 1
+
+    def _other_master(self) -> None:
+        """A command or SYNC frame that is not one of ours: another client drives this rig."""
+        self.stats["other_master"] += 1
+        if self.stats["other_master"] >= _OTHER_MASTER_FRAMES and self._failure is None:
+            self._yielded = True  # from now on send nothing, not even centre: the other master drives
+            self._failure = (
+                f"another client is commanding this rig ({self.stats['other_master']} command/SYNC frames "
+                "this one did not send): only one pservo may drive a rig"
+            )
 
     def _check_bus(self) -> None:
         if self._failure is not None:
@@ -286,6 +326,10 @@ class CanDevice(Device):
             self._take(msg)
 
     def _write(self, valve_v: float) -> None:
+        if self._yielded:  # another master drives the rig: centring from here would fight it
+            if valve_v == self.valve.centre_v:
+                return  # deliberately not sent (module docstring)
+            self._check_bus()
         if self._failure is not None and valve_v != self.valve.centre_v:
             self._check_bus()  # a failed bus: refuse anything but centre
         self._cmd_counter = (self._cmd_counter + 1) & 0xFF
