@@ -41,15 +41,19 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
+def _position_panel(ax, t, r, y) -> None:
+    ax.plot(t, r, "k--", lw=1, label="reference")
+    ax.plot(t, y, lw=1.2, label="position")
+    ax.set_ylabel("position (m)")
+    ax.legend(loc="best")
+
+
 def track_figure(record, path) -> Path:
     plt = _plt()
     s = record.signals
     t, r, y, v = s["t"], s["reference"], s["position"], s["valve"]
     fig, ax = plt.subplots(3, 1, sharex=True, figsize=(8, 7))
-    ax[0].plot(t, r, "k--", lw=1, label="reference")
-    ax[0].plot(t, y, lw=1.2, label="position")
-    ax[0].set_ylabel("position (m)")
-    ax[0].legend(loc="best")
+    _position_panel(ax[0], t, r, y)
     ax[1].plot(t, (r - y) * 1e3, lw=1)
     ax[1].set_ylabel("error (mm)")
     ax[2].plot(t, v, lw=1)
@@ -76,10 +80,7 @@ def warmup_figure(record, path) -> Path:
     s = record.signals
     t, r, y, v = s["t"], s["reference"], s["position"], s["valve"]
     fig, ax = plt.subplots(2, 1, sharex=True, figsize=(8, 5.5))
-    ax[0].plot(t, r, "k--", lw=1, label="reference")
-    ax[0].plot(t, y, lw=1.2, label="position")
-    ax[0].set_ylabel("position (m)")
-    ax[0].legend(loc="best")
+    _position_panel(ax[0], t, r, y)
     ax[1].plot(t, v, lw=1)
     ax[1].set_ylabel("valve (V)")
     ax[1].set_xlabel("t (s)")
