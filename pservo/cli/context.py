@@ -25,7 +25,7 @@ class AppContext:
         # Results are data, never markup: "[aborted]" in a table cell or a path with
         # brackets prints as it is. Messages on stderr may use markup ("[yellow]note:[/]"),
         # so the text from users and run files in them goes through :func:`plain`.
-        self.err = Console(stderr=True, quiet=self.verbosity < 0)
+        self.err = Console(stderr=True, quiet=self.verbosity < 0, soft_wrap=True)  # a message stays one line
         self.out = Console(highlight=False, soft_wrap=True, markup=False)
 
 
