@@ -103,7 +103,8 @@ def test_missing_rig_file_is_bad_input(tmp_path):
 
 def test_sim_refuses_a_can_rig(tmp_path):
     path = tmp_path / "can.toml"
-    path.write_text('[device]\nkind = "can"\n')
+    path.write_text('[device]\nkind = "can"\n[valve]\ncentre_v = 5.0\nmin_v = 0.0\nmax_v = 10.0\n'
+                    '[limits]\nposition_min_m = 0.05\nposition_max_m = 0.55\nwatchdog_s = 0.05\nmax_error_m = 0.25\n')
     with pytest.raises(BadInput, match="not a simulated one"):
         open_device("sim", path)
 

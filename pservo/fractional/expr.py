@@ -26,6 +26,11 @@ from pservo.fractional.fotf import FOTF
 _NUMBER = re.compile(r"(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?")
 #: Deepest nesting of parentheses (the parser recurses once per level).
 MAX_DEPTH = 100
+#: Longest expression (characters): far beyond any transfer function, short of a file's worth.
+MAX_EXPRESSION_LENGTH = 10_000
+#: Largest |order| of a term (an exponent of s, as written or after expanding): beyond it
+#: (jw)^a overflows float64 across the frequency range pservo evaluates; no rig has such orders.
+MAX_ORDER = 100
 _NAME = re.compile(r"[^\W\d]\w*")
 
 
@@ -51,7 +56,7 @@ class _Parser:
     def _error(self, what: str) -> ExpressionError:
         found = self.text[self.pos] if self.pos < len(self.text) else "end of text"
         found = found if found == "end of text" else repr(found)
-        return ExpressionError(f"bad expression {self.text!r}: {what} at column {self.pos + 1} (found {found})")
+        return ExpressionError(f"bad expression {_short(self.text)}: {what} at column {self.pos + 1} (found {found})")
 
     def _expect(self, char: str) -> None:
         if self._peek() != char:
@@ -123,8 +128,14 @@ class _Parser:
         if not float(exponent).is_integer() and not base.is_monomial:
             self.pos = at
             raise self._error("a real exponent needs a single term such as s or (2*s) as its base")
+        if abs(exponent) > MAX_ORDER:
+            self.pos = at
+            raise self._error(f"exponent {exponent:g} is beyond +-{MAX_ORDER}")
         try:
             return base**exponent
+        except OverflowError:
+            self.pos = at
+            raise self._error("number too large (the power overflows)") from None
         except (ValueError, ZeroDivisionError) as exc:
             self.pos = at
             raise self._error(str(exc)) from None
@@ -168,7 +179,27 @@ class _Parser:
 
 
 def parse(text: str) -> FOTF:
-    """Parse ``text`` into an :class:`FOTF`; raises :class:`ExpressionError`."""
+    """Parse ``text`` into an :class:`FOTF`; raises :class:`ExpressionError`.
+
+    Also refused: text over :data:`MAX_EXPRESSION_LENGTH` characters, a result with
+    a term of order beyond +-:data:`MAX_ORDER`, and numbers that overflow."""
     if not isinstance(text, str):
         raise ExpressionError(f"expression must be text, not {type(text).__name__}")
-    return _Parser(text).parse()
+    if len(text) > MAX_EXPRESSION_LENGTH:
+        raise ExpressionError(f"expression of {len(text)} characters, more than {MAX_EXPRESSION_LENGTH}")
+    try:
+        tf = _Parser(text).parse()
+    except OverflowError:
+        raise ExpressionError(f"bad expression {_short(text)}: a number too large (overflow)") from None
+    except ExpressionError:
+        raise
+    except BadInput as exc:  # a non-finite term from the algebra: 1e200*1e200
+        raise ExpressionError(f"bad expression {_short(text)}: {exc} (overflow)") from None
+    orders = [abs(e) for _, e in (*tf.num, *tf.den)]
+    if orders and max(orders) > MAX_ORDER:
+        raise ExpressionError(f"bad expression {_short(text)}: a term of order {max(orders):g}, beyond +-{MAX_ORDER}")
+    return tf
+
+
+def _short(text: str, limit: int = 80) -> str:
+    return repr(text) if len(text) <= limit else repr(text[: limit - 3] + "...")

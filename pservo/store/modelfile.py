@@ -8,20 +8,17 @@ Keys: ``expression`` (text in s, parsed by :mod:`pservo.fractional.expr`),
 
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
 
 import tomli_w
 
 from pservo.errors import BadInput
 from pservo.fractional import FOTF, parse
+from pservo.fractional.expr import MAX_EXPRESSION_LENGTH
 from pservo.paths import calibrations_dir
+from pservo.store.schema import HDF5_SIGNATURE, Text, check_keys, check_table, is_dir, is_file, read_toml, table  # noqa: F401
+# (HDF5_SIGNATURE, read_toml: their old home)
 
 #: Names that mean a shipped model (the paper's, under calibrations/laski/).
 SHIPPED_MODELS = {"G": "laski/G.toml", "H": "laski/H.toml", "H_fo": "laski/H_fo.toml", "Hfo": "laski/H_fo.toml"}
@@ -52,37 +49,6 @@ class Model:
         return data
 
 
-def read_toml(path: Path, what: str) -> dict:
-    """A TOML file as a dict; BadInput with the reason if missing or malformed."""
-    path = Path(path)
-    try:
-        with open(path, "rb") as fh:
-            return tomllib.load(fh)
-    except FileNotFoundError:
-        raise BadInput(f"{what} file not found: {path}") from None
-    except IsADirectoryError:
-        raise BadInput(f"{what} file is a directory: {path}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise BadInput(f"malformed {what} file {path}: {exc}") from None
-    except UnicodeDecodeError:  # TOML is UTF-8 text; tomllib decodes it before parsing
-        raise BadInput(f"{what} file {path} is not a UTF-8 TOML file{_looks_like(path)}") from None
-    except OSError as exc:
-        raise BadInput(f"cannot read {what} file {path}: {exc.strerror}") from None
-
-
-#: the first bytes of every HDF5 file (a run file given where a TOML file belongs)
-HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
-
-
-def _looks_like(path: Path) -> str:
-    try:
-        with open(path, "rb") as fh:
-            head = fh.read(len(HDF5_SIGNATURE))
-    except OSError:
-        return ""
-    return " (this looks like an HDF5 run file)" if head == HDF5_SIGNATURE else ""
-
-
 def write_toml(path: Path, data: dict, what: str = "") -> None:
     """Write atomically: a partial file never replaces a good one. Every TOML file
     pservo writes (models, controllers) goes through here: a folder that does not
@@ -101,19 +67,35 @@ def write_toml(path: Path, data: dict, what: str = "") -> None:
         raise BadInput(f"cannot write {what + ' file ' if what else ''}{path}: {exc.strerror or exc}") from None
 
 
+#: the keys of a model file
+MODEL_KEYS = {
+    "expression": Text(nonempty=True, max_length=MAX_EXPRESSION_LENGTH),
+    "description": Text(required=False, default=""),
+}
+_SIGNAL = {"name": Text(required=False), "unit": Text(required=False)}
+
+
 def load_model_file(path: Path) -> Model:
     data = read_toml(path, "model")
+    where = f"model file {path}"
     if "expression" not in data or not isinstance(data["expression"], str):
-        raise BadInput(f"model file {path} has no 'expression' (a transfer function in s)")
-    tf = parse(data["expression"])
+        raise BadInput(f"{where} has no 'expression' (a transfer function in s)")
+    check_keys(data, {*MODEL_KEYS, "input", "output", "parameters", "fit"}, where)
+    values = check_table({k: data[k] for k in MODEL_KEYS if k in data}, MODEL_KEYS, where)
+    signals = {}
+    for name, default in (("input", {"name": "valve", "unit": "V"}), ("output", {"name": "position", "unit": "m"})):
+        section = table(data, name, where)
+        signals[name] = default if section is None else {**default, **check_table(section, _SIGNAL, f"{where} [{name}]")}
+    extra = {name: table(data, name, where) or {} for name in ("parameters", "fit")}
+    tf = parse(values["expression"])
     return Model(
         tf=tf,
-        expression=data["expression"],
-        description=data.get("description", ""),
-        input=data.get("input", {"name": "valve", "unit": "V"}),
-        output=data.get("output", {"name": "position", "unit": "m"}),
-        parameters=data.get("parameters", {}),
-        fit=data.get("fit", {}),
+        expression=values["expression"],
+        description=values["description"],
+        input=signals["input"],
+        output=signals["output"],
+        parameters=extra["parameters"],
+        fit=extra["fit"],
         path=Path(path),
     )
 
@@ -125,11 +107,13 @@ def save_model_file(path: Path, model: Model) -> None:
 def resolve_model(spec: str) -> Model:
     """A model from a command-line SPEC: a model file, a shipped name (G, H, H_fo),
     or an expression in s."""
+    if not isinstance(spec, str) or not spec.strip():
+        raise BadInput("empty model: give a model file, G, H, H_fo or an expression in s")
     spec = spec.strip()
     if spec in SHIPPED_MODELS:
         return load_model_file(calibrations_dir() / SHIPPED_MODELS[spec])
-    if Path(spec).is_dir():
+    if is_dir(spec):
         raise BadInput(f"{spec} is a directory, not a model file or expression")
-    if spec.endswith(".toml") or Path(spec).is_file():
+    if spec.endswith(".toml") or is_file(spec):
         return load_model_file(Path(spec))
     return Model(tf=parse(spec), expression=spec, description="expression")

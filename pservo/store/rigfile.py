@@ -17,13 +17,14 @@ read by their back ends.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from pservo.devices.base import ValveRange
 from pservo.errors import BadInput
 from pservo.paths import calibrations_dir
-from pservo.store.modelfile import read_toml
+from pservo.store.schema import InputWarning, Num, Text, check_keys, check_table, read_toml, shown, table
 
 #: The shipped rig description used when --rig is not given, per device kind.
 DEFAULT_RIGS = {"sim": "laski/rig-sim.toml", "model": "laski/rig-sim.toml", "can": "laski/rig-can-dbc.toml"}
@@ -61,42 +62,74 @@ class Rig:
         return value
 
 
-def _floats(table: dict, where: str, allowed: set[str]) -> dict:
-    unknown = set(table) - allowed
-    if unknown:
-        raise BadInput(f"{where}: unknown key(s) {', '.join(sorted(unknown))}")
-    out = {}
-    for key, value in table.items():
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise BadInput(f"{where}: {key} must be a number, not {value!r}")
-        out[key] = float(value)
-    return out
+#: valve commands (V, absolute): analogue valves take 0..10 V or -10..+10 V
+VALVE_FIELDS = {
+    "centre_v": Num("V", -15.0, 15.0),
+    "min_v": Num("V", -15.0, 15.0),
+    "max_v": Num("V", -15.0, 15.0),
+}
+#: soft limits and the safety thresholds of pservo.runner.safety; a value that would
+#: turn a check off (nan, inf, 0, negative, a bound nothing can reach) is refused
+LIMIT_FIELDS = {
+    "position_min_m": Num("m", -5.0, 5.0),
+    "position_max_m": Num("m", -5.0, 5.0),
+    "watchdog_s": Num("s", 0.0, 1.0, low_open=True,
+                      why="the sensor watchdog must trip on a sensor silent for a second at the slowest sample time"),
+    "max_error_m": Num("m", 0.0, 5.0, low_open=True),
+    "stuck_vs": Num("V s", 0.0, 1.0, low_open=True,
+                    why="above 1 V s a stuck sensor goes unnoticed for a second at full opening"),
+    "stuck_deadband_v": Num("V", 0.0, 1.0, high_open=True,
+                            why="the stuck-sensor check counts offsets up to 1 V; a dead-band that wide turns it off"),
+}
+#: [device] keys (the back ends read their own sections)
+DEVICE_FIELDS = {"kind": Text(choices=("sim", "can")), "name": Text(required=False, max_length=200)}
+#: keys a CAN rig must give (the stuck-sensor thresholds have measured defaults)
+CAN_REQUIRED = {"valve": ("centre_v", "min_v", "max_v"),
+                "limits": ("position_min_m", "position_max_m", "watchdog_s", "max_error_m")}
+#: top-level tables of a rig file
+SECTIONS = ("device", "valve", "limits", "sim", "model", "can")
 
 
 def load_rig(path: Path) -> Rig:
-    """Read and check a rig file; BadInput naming the problem."""
+    """Read and check a rig file; BadInput naming the problem.
+
+    A missing [valve] or [limits] table takes the defaults with an
+    :class:`~pservo.store.schema.InputWarning` for a simulated rig, and is
+    refused for a CAN rig (a real rig's limits cannot be guessed)."""
     data = read_toml(path, "rig")
     where = f"rig file {path}"
-    device = data.get("device", {})
-    kind = device.get("kind")
-    if kind not in ("sim", "can"):
-        raise BadInput(f"{where}: [device] kind must be 'sim' or 'can', not {kind!r}")
-    valve = ValveRange(**_floats(data.get("valve", {}), f"{where} [valve]", {"centre_v", "min_v", "max_v"}))
+    check_keys(data, SECTIONS, where)
+    for name in SECTIONS:
+        table(data, name, where)  # each present section is a table
+    device = table(data, "device", where) or {}
+    if device.get("kind") not in ("sim", "can"):
+        raise BadInput(f"{where}: [device] kind must be 'sim' or 'can', not {shown(device.get('kind'))}")
+    device = check_table(device, DEVICE_FIELDS, f"{where} [device]")
+    kind = device["kind"]
+    sections = {}
+    for name, fields, default in (("valve", VALVE_FIELDS, ValveRange()), ("limits", LIMIT_FIELDS, SafetyLimits())):
+        section = table(data, name, where)
+        if section is None:
+            defaults = ", ".join(f"{k} = {v:g}" for k, v in vars(default).items())
+            if kind == "can":
+                raise BadInput(f"{where}: a CAN rig needs a [{name}] table (a real rig's {name} cannot be guessed)")
+            warnings.warn(f"{where} has no [{name}] table: using the defaults {defaults}", InputWarning, stacklevel=2)
+            section = {}
+        sections[name] = check_table(section, fields, f"{where} [{name}]", partial=True)
+        missing = [k for k in CAN_REQUIRED.get(name, ()) if k not in section]
+        if kind == "can" and missing:
+            raise BadInput(f"{where} [{name}]: a CAN rig must give {', '.join(missing)} (a real rig's cannot be guessed)")
+    valve = ValveRange(**sections["valve"])
     if not valve.min_v < valve.centre_v < valve.max_v:
-        raise BadInput(f"{where} [valve]: need min_v < centre_v < max_v")
-    limits = SafetyLimits(
-        **_floats(
-            data.get("limits", {}),
-            f"{where} [limits]",
-            {"position_min_m", "position_max_m", "watchdog_s", "max_error_m", "stuck_vs", "stuck_deadband_v"},
-        )
-    )
-    if not limits.position_min_m < limits.position_max_m:
-        raise BadInput(f"{where} [limits]: need position_min_m < position_max_m")
-    if limits.watchdog_s <= 0 or limits.max_error_m <= 0:
-        raise BadInput(f"{where} [limits]: watchdog_s and max_error_m must be positive")
-    if limits.stuck_vs <= 0 or not 0 <= limits.stuck_deadband_v < 1.0:
-        raise BadInput(f"{where} [limits]: need stuck_vs > 0 (V s) and 0 <= stuck_deadband_v < 1 V")
+        raise BadInput(f"{where} [valve]: need min_v < centre_v < max_v, not {valve.min_v:g}, {valve.centre_v:g}, {valve.max_v:g} V")
+    limits = SafetyLimits(**sections["limits"])
+    span = limits.position_max_m - limits.position_min_m
+    if not span > 0:
+        raise BadInput(f"{where} [limits]: need position_min_m < position_max_m, not "
+                       f"{limits.position_min_m:g} and {limits.position_max_m:g} m")
+    if limits.max_error_m >= span:
+        raise BadInput(f"{where} [limits]: max_error_m = {limits.max_error_m:g} m must be below the soft-limit span "
+                       f"{span:g} m (position_max_m - position_min_m), else the divergence check can never trip")
     return Rig(kind=kind, name=device.get("name", Path(path).stem), valve=valve, limits=limits, raw=data, path=Path(path))
 
 
