@@ -58,7 +58,7 @@ def test_sim_section_overrides_and_options(tmp_path):
     [
         ("mass = 3", "unknown sim parameter"),
         ('parameter_set = "festo"', "unknown parameter_set"),
-        ("mass_kg = -1", "mass_kg must be positive"),
+        ("mass_kg = -1", "mass_kg = -1 kg is out of range"),
         ('mass_kg = "heavy"', "must be a number"),
         ("initial_position_m = 0.9", "within the stroke"),
         ("cold_state = 2", "cold_state"),

@@ -110,8 +110,8 @@ def test_track_signals_and_overrides():
     [
         (dict(ref="square"), "unknown reference"),
         (dict(ref="step", frequency=1.0), "does not apply"),
-        (dict(ref="sine", duration=-1.0), "must be >"),
-        (dict(ref="sine", frequency=600.0), "must be <="),
+        (dict(ref="sine", duration=-1.0), "out of range .need 0 < duration_s"),
+        (dict(ref="sine", frequency=600.0), "above the Nyquist frequency"),
         (dict(ref="sine", amplitude=math.nan), "finite"),
         (dict(ref="sine", ts=0.0), "ts"),
         (dict(ref="sine", ts=1e-4, duration=1e-4), "under two samples"),

@@ -12,13 +12,12 @@ Every key is checked here; a malformed file is BadInput naming file and key.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from pathlib import Path
 
 from pservo.errors import BadInput
 from pservo.paths import protocols_dir
-from pservo.store.modelfile import read_toml
+from pservo.store.schema import Num, Nums, Text, check_table, is_dir, is_file, read_toml, shown
 
 #: the shipped protocol of each run kind
 DEFAULT_PROTOCOLS = {
@@ -28,20 +27,58 @@ DEFAULT_PROTOCOLS = {
     "track": "track",
 }
 
-#: keys allowed in each kind's tables (besides kind, ts, controller, description)
-_TABLES = {
-    "warmup": {"moves": {"count", "range_m", "min_distance_m", "speed_m_s", "dwell_s"}},
-    "identify-step": {"steps": {"levels_m", "hold_s"}},
-    "identify-dft": {"square": {"offset_m", "amplitude_m", "period_s", "settle_periods", "M"}},
+#: sample times accepted (s): 10 us .. 100 ms
+TS_RANGE = (1e-5, 0.1)
+#: longest tracking test (s): 24 h, an endurance run
+MAX_DURATION_S = 24 * 3600.0
+#: longest hold, dwell or settling phase (s)
+MAX_HOLD_S = 600.0
+
+_POSITION = Num("m", -5.0, 5.0)
+_SPEED = Num("m/s", 1e-3, 2.0)
+_AMPLITUDE = Num("m", -5.0, 5.0)
+_DURATION = Num("s", 0.0, MAX_DURATION_S, low_open=True)
+#: every table of each kind: key -> field (unit, range). A plan may add checks
+#: that involve several keys or the sample time (pservo.protocols.plans).
+FIELDS = {
+    "warmup": {"moves": {
+        "count": Num("", 1, 10_000, integer=True),
+        "range_m": Nums(_POSITION, length=2),
+        "min_distance_m": Num("m", 0.0, 5.0),
+        "speed_m_s": _SPEED,
+        "dwell_s": Nums(Num("s", 0.0, MAX_HOLD_S, low_open=True), length=2),
+    }},
+    "identify-step": {"steps": {
+        "levels_m": Nums(_POSITION, min_length=2, max_length=100_000),
+        "hold_s": Num("s", 0.0, MAX_HOLD_S, low_open=True),
+    }},
+    "identify-dft": {"square": {
+        "offset_m": _POSITION,
+        "amplitude_m": Num("m", 0.0, 5.0, low_open=True),
+        "period_s": Num("s", 0.0, 3600.0, low_open=True),
+        "settle_periods": Num("", 0, 1000, integer=True),
+        "M": Num("", 1, 1000, integer=True),
+    }},
     "track": {
-        "sine": {"offset_m", "amplitude_m", "frequency_hz", "duration_s"},
-        "step": {"offset_m", "amplitude_m", "duration_s"},
-        "ramp": {"offset_m", "amplitude_m", "duration_s"},
-        "multistep": {"offset_m", "amplitude_m", "duration_s", "levels"},
+        "sine": {"offset_m": _POSITION, "amplitude_m": _AMPLITUDE, "duration_s": _DURATION,
+                 "frequency_hz": Num("Hz", 0.0, 0.5 / TS_RANGE[0], low_open=True)},
+        "step": {"offset_m": _POSITION, "amplitude_m": _AMPLITUDE, "duration_s": _DURATION},
+        "ramp": {"offset_m": _POSITION, "amplitude_m": _AMPLITUDE, "duration_s": _DURATION},
+        "multistep": {"offset_m": _POSITION, "amplitude_m": _AMPLITUDE, "duration_s": _DURATION,
+                      "levels": Nums(Num("", -1000.0, 1000.0), max_length=100_000)},
     },
 }
-_APPROACH = {"speed_m_s", "settle_s"}
-_TOP = {"kind", "ts", "controller", "description", "approach"}
+APPROACH_FIELDS = {"speed_m_s": _SPEED, "settle_s": Num("s", 0.0, MAX_HOLD_S)}
+TOP_FIELDS = {
+    "kind": Text(),
+    "ts": Num("s", *TS_RANGE),
+    "controller": Text(nonempty=True, max_length=10_000),
+    "description": Text(required=False),
+}
+#: keys allowed in each kind's tables (besides kind, ts, controller, description)
+_TABLES = {kind: {name: set(fields) for name, fields in tables.items()} for kind, tables in FIELDS.items()}
+_APPROACH = set(APPROACH_FIELDS)
+_TOP = {*TOP_FIELDS, "approach"}
 
 
 @dataclass(frozen=True)
@@ -76,8 +113,8 @@ def _locate(spec: str | Path) -> tuple[str, Path]:
     text = str(spec)
     if "/" not in text and "\\" not in text and not text.endswith(".toml"):
         path = protocols_dir() / f"{text}.toml"
-        if not path.is_file():
-            if Path(text).is_dir():
+        if not is_file(path):
+            if is_dir(text):
                 raise BadInput(f"{text} is a directory, not a protocol file or a shipped protocol name")
             raise BadInput(f"unknown protocol {text!r}; shipped: {', '.join(shipped_protocols())}, or give a file path")
         return text, path
@@ -86,43 +123,18 @@ def _locate(spec: str | Path) -> tuple[str, Path]:
 
 
 def number(table: dict, key: str, where: str, *, low: float | None = None, high: float | None = None,
-           low_open: bool = False, integer: bool = False) -> float:
+           low_open: bool = False, integer: bool = False, unit: str = "") -> float:
     """``table[key]`` as a finite number in [low, high] (``low_open``: > low); BadInput if not."""
-    value = table.get(key)
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise BadInput(f"{where}: {key} must be a number, not {value!r}")
-    if integer and not (isinstance(value, int) or float(value).is_integer()):
-        raise BadInput(f"{where}: {key} must be a whole number, not {value!r}")
-    value = float(value)
-    if not math.isfinite(value):
-        raise BadInput(f"{where}: {key} must be finite, not {value!r}")
-    if low is not None and (value <= low if low_open else value < low):
-        raise BadInput(f"{where}: {key} = {value:g} must be {'>' if low_open else '>='} {low:g}")
-    if high is not None and value > high:
-        raise BadInput(f"{where}: {key} = {value:g} must be <= {high:g}")
-    return int(value) if integer else value
+    return Num(unit, low, high, low_open=low_open, integer=integer).check(table.get(key), key, where)
 
 
 def numbers(table: dict, key: str, where: str, *, length: int | None = None, min_length: int = 1) -> list[float]:
     """``table[key]`` as a list of finite numbers."""
-    value = table.get(key)
-    if not isinstance(value, list) or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in value):
-        raise BadInput(f"{where}: {key} must be a list of numbers, not {value!r}")
-    if length is not None and len(value) != length:
-        raise BadInput(f"{where}: {key} must have {length} numbers, not {len(value)}")
-    if len(value) < min_length:
-        raise BadInput(f"{where}: {key} needs at least {min_length} number{'s' if min_length > 1 else ''}")
-    if not all(math.isfinite(v) for v in value):
-        raise BadInput(f"{where}: {key} must be finite numbers")
-    return [float(v) for v in value]
-
-
-#: sample times accepted (s): 10 us .. 100 ms
-TS_RANGE = (1e-5, 0.1)
+    return Nums(Num(), length=length, min_length=min_length).check(table.get(key), key, where)
 
 
 def check_ts(ts: float, where: str) -> float:
-    return number({"ts": ts}, "ts", where, low=TS_RANGE[0], high=TS_RANGE[1])
+    return TOP_FIELDS["ts"].check(ts, "ts", where)
 
 
 def load_protocol(spec: str | Path | None, kind: str) -> ProtocolFile:
@@ -136,14 +148,15 @@ def load_protocol(spec: str | Path | None, kind: str) -> ProtocolFile:
     if "kind" not in data:
         raise BadInput(f"{where}: missing key kind (this command needs kind = {kind!r})")
     if data.get("kind") != kind:
-        raise BadInput(f"{where}: kind is {data.get('kind')!r}, this command needs {kind!r}")
+        raise BadInput(f"{where}: kind is {shown(data.get('kind'))}, this command needs {kind!r}")
     tables = _TABLES[kind]
     unknown = set(data) - _TOP - set(tables)
     if unknown:
         raise BadInput(f"{where}: unknown key(s) {', '.join(sorted(unknown))}")
     check_ts(data.get("ts"), where)
     if not isinstance(data.get("controller"), str) or not data["controller"].strip():
-        raise BadInput(f"{where}: controller must be a controller spec (text), not {data.get('controller')!r}")
+        raise BadInput(f"{where}: controller must be a controller spec (text), not {shown(data.get('controller'))}")
+    check_table({k: data[k] for k in TOP_FIELDS if k in data}, TOP_FIELDS, where)
     for table, allowed in {**tables, "approach": _APPROACH}.items():
         value = data.get(table)
         if value is None:
@@ -158,7 +171,5 @@ def load_protocol(spec: str | Path | None, kind: str) -> ProtocolFile:
         missing = allowed - set(value)
         if missing:
             raise BadInput(f"{where} [{table}]: missing key(s) {', '.join(sorted(missing))}")
-    approach = data["approach"]
-    number(approach, "speed_m_s", f"{where} [approach]", low=0.0, low_open=True, high=2.0)
-    number(approach, "settle_s", f"{where} [approach]", low=0.0, high=600.0)
+        check_table(value, APPROACH_FIELDS if table == "approach" else FIELDS[kind][table], f"{where} [{table}]")
     return ProtocolFile(name=name, path=path, data=data)

@@ -21,7 +21,29 @@ import numpy as np
 
 from pservo.errors import BadInput
 from pservo.protocols import signals
-from pservo.protocols.files import ProtocolFile, check_ts, number, numbers
+from pservo.protocols.files import APPROACH_FIELDS, FIELDS, ProtocolFile, check_ts
+
+#: the most samples a protocol may generate up front (its reference, float64):
+#: 2 GiB, 268 435 456 samples (24 h at 1 ms is 86.4 million, 0.64 GiB)
+MAX_REFERENCE_SAMPLES = 2**28
+
+
+def check_size(n: int, what: str, ts: float) -> int:
+    """BadInput, with the numbers, if a reference of ``n`` samples of ``ts`` would be
+    larger than :data:`MAX_REFERENCE_SAMPLES`; computed before anything is generated."""
+    if n > MAX_REFERENCE_SAMPLES:
+        raise BadInput(
+            f"{what} would generate {n:,} samples ({n * 8 / 2**30:.3g} GiB of float64 for the reference alone, "
+            f"{n * ts:.6g} s at ts = {ts:g} s), more than the {MAX_REFERENCE_SAMPLES:,} samples "
+            f"({MAX_REFERENCE_SAMPLES * 8 / 2**30:g} GiB) a run may hold: shorten it or use a longer sample time"
+        )
+    return n
+
+
+def _take(kind: str, table_name: str, table: dict, key: str, where: str, option: str | None = None):
+    """``table[key]`` checked by the protocol field (unit, range); ``option`` names the
+    command-line option it came from, if it did."""
+    return FIELDS[kind][table_name][key].check(table.get(key), key, option or where)
 
 #: the references of ``track``
 TRACK_REFS = ("sine", "step", "ramp", "multistep")
@@ -71,8 +93,16 @@ class Plan:
     def with_approach(self, position_m: float) -> Plan:
         """This plan after a ramp from ``position_m`` to :attr:`start_m` at the
         approach speed and a hold of ``settle_s`` there; every index shifted."""
-        ramp = signals.ramp_between(float(position_m), self.start_m, self.approach["speed_m_s"], self.ts)
-        hold = signals.constant(signals.whole_samples(self.approach["settle_s"], self.ts, "settle_s"), self.start_m)
+        speed = APPROACH_FIELDS["speed_m_s"].check(self.approach["speed_m_s"], "speed_m_s", "[approach]")
+        settle = APPROACH_FIELDS["settle_s"].check(self.approach["settle_s"], "settle_s", "[approach]")
+        distance = abs(float(position_m) - self.start_m)
+        if not np.isfinite(distance):
+            raise BadInput(f"the approach from {position_m!r} m is not finite")
+        n_ramp = int(min(distance / (speed * self.ts), 2.0 * MAX_REFERENCE_SAMPLES)) + 1
+        n_hold = signals.whole_samples(settle, self.ts, "settle_s")
+        check_size(n_ramp + n_hold + self.n, f"the {self.kind} run with its approach", self.ts)
+        ramp = signals.ramp_between(float(position_m), self.start_m, speed, self.ts)
+        hold = signals.constant(n_hold, self.start_m)
         lead = np.concatenate([ramp, hold])
         shift = lead.size
         phases = [Phase("approach", 0, shift)] if shift else []
@@ -131,18 +161,23 @@ def warmup_plan(proto: ProtocolFile, seed: int, *, moves: int | None = None, ts:
     ts, controller, approach, desc = _base(proto, ts, None)
     where = f"protocol file {proto.path} [moves]"
     table = proto.table("moves")
-    count = moves if moves is not None else table["count"]
-    count = number({"count": count}, "count", "--moves" if moves is not None else where, low=1, high=10000, integer=True)
-    lo, hi = numbers(table, "range_m", where, length=2)
+    table = dict(table)
+    if moves is not None:
+        table["count"] = moves
+    count = _take("warmup", "moves", table, "count", where, "--moves" if moves is not None else None)
+    lo, hi = _take("warmup", "moves", table, "range_m", where)
     if not lo < hi:
         raise BadInput(f"{where}: range_m needs low < high")
-    min_dist = number(table, "min_distance_m", where, low=0.0)
+    min_dist = _take("warmup", "moves", table, "min_distance_m", where)
     if min_dist >= (hi - lo) / 2:
         raise BadInput(f"{where}: min_distance_m must be less than half of range_m")
-    speed = number(table, "speed_m_s", where, low=0.0, low_open=True, high=2.0)
-    d_lo, d_hi = numbers(table, "dwell_s", where, length=2)
+    speed = _take("warmup", "moves", table, "speed_m_s", where)
+    d_lo, d_hi = _take("warmup", "moves", table, "dwell_s", where)
     if not 0 < d_lo <= d_hi:
         raise BadInput(f"{where}: dwell_s needs 0 < low <= high")
+    # the most samples the moves can take: every ramp across the whole range, every dwell the longest
+    per_move = int((hi - lo) / (speed * ts)) + 2 + signals.whole_samples(d_hi, ts, "dwell")
+    check_size(count * per_move, f"the warm-up ({count} moves of up to {per_move * ts:.6g} s)", ts)
 
     rng = np.random.default_rng(seed)
     targets = [float(rng.uniform(lo, hi))]
@@ -173,9 +208,10 @@ def step_plan(proto: ProtocolFile, *, ts: float | None = None) -> Plan:
     ts, controller, approach, desc = _base(proto, ts, None)
     where = f"protocol file {proto.path} [steps]"
     table = proto.table("steps")
-    levels = numbers(table, "levels_m", where, min_length=2)
-    hold = number(table, "hold_s", where, low=0.0, low_open=True, high=600.0)
+    levels = _take("identify-step", "steps", table, "levels_m", where)
+    hold = _take("identify-step", "steps", table, "hold_s", where)
     h = max(1, signals.whole_samples(hold, ts, "hold_s"))
+    check_size(len(levels) * h, f"identify step ({len(levels)} levels of {h * ts:g} s)", ts)
     reference = np.repeat(np.asarray(levels), h)
     steps, marks = [], []
     for j in range(1, len(levels)):
@@ -199,18 +235,20 @@ def dft_plan(proto: ProtocolFile, *, ts: float | None = None, amplitude: float |
     ts, controller, approach, desc = _base(proto, ts, None)
     where = f"protocol file {proto.path} [square]"
     table = dict(proto.table("square"))
+    options = {}
     for key, value, opt in (("amplitude_m", amplitude, "--amplitude"), ("period_s", period, "--period"), ("M", m, "--m")):
         if value is not None:
             table[key] = value
-    offset = number(table, "offset_m", where)
-    amp = number(table, "amplitude_m", where, low=0.0, low_open=True)
-    per = number(table, "period_s", where, low=0.0, low_open=True, high=3600.0)
-    settle = number(table, "settle_periods", where, low=0, high=1000, integer=True)
-    big_m = number(table, "M", where, low=1, high=1000, integer=True)
+            options[key] = opt
+    values = {key: _take("identify-dft", "square", table, key, where, options.get(key))
+              for key in ("offset_m", "amplitude_m", "period_s", "settle_periods", "M")}
+    offset, amp, per = values["offset_m"], values["amplitude_m"], values["period_s"]
+    settle, big_m = values["settle_periods"], values["M"]
     n_per = signals.whole_samples(per, ts, "period_s", exact=True)
     if n_per < 4 or n_per % 2:
         raise BadInput(f"the square-wave period {per} s is {n_per} samples of {ts} s: it must be an even number >= 4")
-    n = (settle + 2 * big_m) * n_per
+    n = check_size((settle + 2 * big_m) * n_per,
+                   f"identify dft ({settle} + 2 x {big_m} periods of {n_per} samples)", ts)
     reference = signals.square(n, offset, amp, n_per)
     i0 = settle * n_per
     phases = ([Phase("settle", 0, i0)] if i0 else []) + [Phase("record", i0, n)]
@@ -243,16 +281,19 @@ def track_plan(proto: ProtocolFile, ref: str, *, controller: str | None = None, 
                 raise BadInput(f"--{key.split('_')[0]} does not apply to the {ref} reference")
             table[key] = value
     where = f"track {ref}"
-    off = number(table, "offset_m", where)
-    amp = number(table, "amplitude_m", where)
-    dur = number(table, "duration_s", where, low=0.0, low_open=True, high=3600.0)
+    off = _take("track", ref, table, "offset_m", where, "--offset" if offset is not None else None)
+    amp = _take("track", ref, table, "amplitude_m", where, "--amplitude" if amplitude is not None else None)
+    dur = _take("track", ref, table, "duration_s", where, "--duration" if duration is not None else None)
     n = signals.whole_samples(dur, ts, "duration_s") + 1
     if n < 3:
         raise BadInput(f"{where}: duration {dur} s is under two samples of {ts} s")
+    check_size(n, f"track {ref} ({dur:g} s at ts = {ts:g} s)", ts)
     params = {"ref": ref, "offset_m": off, "amplitude_m": amp, "duration_s": dur}
     start = off
     if ref == "sine":
-        freq = number(table, "frequency_hz", where, low=0.0, low_open=True, high=0.5 / ts)
+        freq = _take("track", ref, table, "frequency_hz", where, "--frequency" if frequency is not None else None)
+        if freq > 0.5 / ts:
+            raise BadInput(f"{where}: frequency_hz = {freq:g} Hz is above the Nyquist frequency 0.5/ts = {0.5 / ts:g} Hz")
         params["frequency_hz"] = freq
         reference = signals.sine(n, ts, off, amp, freq)
     elif ref == "step":
@@ -260,7 +301,7 @@ def track_plan(proto: ProtocolFile, ref: str, *, controller: str | None = None, 
     elif ref == "ramp":
         reference = signals.ramp(n, ts, off, amp, dur)
     else:
-        levels = numbers(table, "levels", where)
+        levels = _take("track", ref, table, "levels", where)
         params["levels"] = levels
         reference = signals.multistep(n, off, amp, levels)
         start = float(reference[0])

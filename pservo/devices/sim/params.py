@@ -13,6 +13,7 @@ import math
 from dataclasses import asdict, dataclass, fields, replace
 
 from pservo.errors import BadInput
+from pservo.store.schema import Num, check_table, shown
 
 
 @dataclass(frozen=True)
@@ -98,34 +99,65 @@ PARAMETER_SETS: dict[str, SimParams] = {
 #: Keys of a rig file's [sim] section that are not parameters.
 DEVICE_KEYS = {"parameter_set", "initial_position_m", "cold_state"}
 
-_POSITIVE = {
-    "supply_gauge_pa", "p_atm_pa", "temperature_k", "gas_constant_j_kg_k", "bore_m", "stroke_m",
-    "dead_volume_m3", "mass_kg", "valve_span_v", "spool_frequency_hz", "spool_damping", "cmax_m3_s_pa",
-    "rho0_kg_m3", "t0_k", "alpha_in", "alpha_out", "alpha_work", "stribeck_velocity_m_s",
-    "stick_velocity_m_s", "cold_distance_m", "idle_time_constant_s", "dwell_time_s",
-    "stop_stick_velocity_m_s", "substep_s",
-}  # fmt: skip
+#: the range of every parameter, with its unit (pservo.store.schema.Num): physically
+#: meaningful and numerically safe. A parameter without an entry must only be finite.
+RANGES: dict[str, Num] = {
+    "supply_gauge_pa": Num("Pa", 0.0, 2e6, low_open=True),
+    "p_atm_pa": Num("Pa", 1e4, 2e5),
+    "temperature_k": Num("K", 200.0, 400.0),
+    "gas_constant_j_kg_k": Num("J/(kg K)", 50.0, 5000.0),
+    "bore_m": Num("m", 1e-3, 0.5),
+    "stroke_m": Num("m", 1e-3, 5.0),
+    "dead_volume_m3": Num("m^3", 1e-9, 1e-2),
+    "mass_kg": Num("kg", 1e-3, 1e3),
+    "load_force_n": Num("N", -1e5, 1e5),
+    "valve_centre_v": Num("V", -15.0, 15.0),
+    "valve_span_v": Num("V", 0.0, 15.0, low_open=True),
+    "spool_frequency_hz": Num("Hz", 0.0, 1000.0, low_open=True),
+    "spool_damping": Num("", 0.0, 10.0, low_open=True),
+    "opening_gain": Num("", 0.0, 100.0),
+    "cmax_m3_s_pa": Num("m^3/(s Pa)", 0.0, 1e-5, low_open=True),
+    "critical_ratio": Num("", 0.0, 1.0, low_open=True, high_open=True),
+    "laminar_ratio": Num("", 0.0, 1.0, low_open=True, high_open=True),
+    "leak_m3_s_pa": Num("m^3/(s Pa)", 0.0, 1e-6),
+    "rho0_kg_m3": Num("kg/m^3", 0.0, 10.0, low_open=True),
+    "t0_k": Num("K", 200.0, 400.0),
+    "alpha_in": Num("", 0.5, 2.0),
+    "alpha_out": Num("", 0.5, 2.0),
+    "alpha_work": Num("", 0.5, 2.0),
+    "static_friction_n": Num("N", 0.0, 1e4),
+    "coulomb_friction_n": Num("N", 0.0, 1e4),
+    "stribeck_velocity_m_s": Num("m/s", 0.0, 10.0, low_open=True),
+    "viscous_n_s_m": Num("N s/m", 0.0, 1e5),
+    "stick_velocity_m_s": Num("m/s", 0.0, 1.0, low_open=True),
+    "cold_gain": Num("", 0.0, 10.0),
+    "cold_distance_m": Num("m", 0.0, 1e3, low_open=True),
+    "idle_time_constant_s": Num("s", 0.0, 1e7, low_open=True),
+    "dwell_gain": Num("", 0.0, 10.0),
+    "dwell_time_s": Num("s", 0.0, 1e4, low_open=True),
+    "restitution": Num("", 0.0, 1.0, high_open=True),
+    "stop_stick_velocity_m_s": Num("m/s", 0.0, 10.0, low_open=True),
+    "sensor_quantum_m": Num("m", 0.0, 1e-2),
+    "sensor_noise_m": Num("m", 0.0, 1e-2),
+    # above 1 ms the explicit integration is unstable; at 0.1 us a simulated sample already
+    # costs about its own length in wall time (measured 0.97 ms per 1 ms sample, 97 ns a
+    # sub-step, load average 6.2); 1e-12 s took 30 s a sample
+    "substep_s": Num("s", 1e-7, 1e-3, why="above 1 ms the explicit integration is unstable; below 0.1 us "
+                     "one sample of simulated time takes far longer than real time (30 s a sample at 1e-12 s)"),
+}
+#: device options of a [sim] section (not parameters)
+OPTION_FIELDS = {"initial_position_m": Num("m"), "cold_state": Num("", 0.0, 1.0)}
 
 
 def _check(p: SimParams, where: str) -> SimParams:
     for f in fields(p):
         if f.name == "name":
             continue
-        value = getattr(p, f.name)
-        if not math.isfinite(value):
-            raise BadInput(f"{where}: {f.name} must be finite, not {value!r}")
-        if f.name in _POSITIVE and value <= 0:
-            raise BadInput(f"{where}: {f.name} must be positive, not {value!r}")
-        if f.name not in _POSITIVE and f.name != "load_force_n" and value < 0:
-            raise BadInput(f"{where}: {f.name} must not be negative, not {value!r}")
+        RANGES.get(f.name, Num()).check(getattr(p, f.name), f.name, where)
     if not 0 < p.critical_ratio < p.laminar_ratio < 1:
         raise BadInput(f"{where}: need 0 < critical_ratio < laminar_ratio < 1")
     if p.coulomb_friction_n > p.static_friction_n:
         raise BadInput(f"{where}: coulomb_friction_n must not exceed static_friction_n")
-    if p.restitution >= 1:
-        raise BadInput(f"{where}: restitution must be below 1")
-    if p.substep_s > 1e-3:
-        raise BadInput(f"{where}: substep_s above 1 ms makes the explicit integration unstable")
     return p
 
 
@@ -133,17 +165,13 @@ def sim_params(parameter_set: str = "laski", overrides: dict | None = None, wher
     """A shipped parameter set with ``overrides`` (name -> number); BadInput naming
     an unknown set, an unknown parameter or a value out of range."""
     if parameter_set not in PARAMETER_SETS:
-        raise BadInput(f"{where}: unknown parameter_set {parameter_set!r} (valid: {', '.join(PARAMETER_SETS)})")
+        raise BadInput(f"{where}: unknown parameter_set {shown(parameter_set)} (valid: {', '.join(PARAMETER_SETS)})")
     names = {f.name for f in fields(SimParams)} - {"name"}
     overrides = dict(overrides or {})
     unknown = set(overrides) - names
     if unknown:
         raise BadInput(f"{where}: unknown sim parameter(s) {', '.join(sorted(unknown))}")
-    values = {}
-    for key, value in overrides.items():
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise BadInput(f"{where}: {key} must be a number, not {value!r}")
-        values[key] = float(value)
+    values = {key: float(RANGES.get(key, Num()).check(value, key, where)) for key, value in overrides.items()}
     return _check(replace(PARAMETER_SETS[parameter_set], **values), where)
 
 
@@ -155,12 +183,6 @@ def params_from_section(section: dict, where: str = "[sim]") -> tuple[SimParams,
     section = dict(section)
     name = section.pop("parameter_set", "laski")
     if not isinstance(name, str):
-        raise BadInput(f"{where}: parameter_set must be a name, not {name!r}")
-    options = {}
-    for key in ("initial_position_m", "cold_state"):
-        if key in section:
-            value = section.pop(key)
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise BadInput(f"{where}: {key} must be a number, not {value!r}")
-            options[key] = float(value)
-    return sim_params(name, section, where), options
+        raise BadInput(f"{where}: parameter_set must be a name, not {shown(name)}")
+    options = check_table({k: section.pop(k) for k in OPTION_FIELDS if k in section}, OPTION_FIELDS, where, partial=True)
+    return sim_params(name, section, where), options  # initial_position_m within the stroke: SimDevice
