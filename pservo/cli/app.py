@@ -14,8 +14,11 @@ import click
 
 from pservo import __version__
 from pservo.cli.context import AppContext
-from pservo.cli.main import EXIT_INTERRUPTED
+from pservo.cli.main import EXIT_INTERRUPTED, print_input_warnings
 from pservo.errors import PservoError
+
+#: the largest --seed: run files store it as a 64-bit signed integer
+MAX_SEED = 2**63 - 1
 
 
 class _Group(click.Group):
@@ -23,6 +26,7 @@ class _Group(click.Group):
     line on stderr and its exit status (design.md: 2 for bad usage or input)."""
 
     def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+        print_input_warnings()
         if not standalone_mode:
             return super().main(args, prog_name, complete_var, standalone_mode, **extra)
         try:
@@ -89,7 +93,7 @@ def _fail(message: str, code: int, ctx: click.Context) -> None:
     show_default=True,
     help="Folder for run files.",
 )
-@click.option("--seed", type=click.IntRange(min=0), help="Random seed (recorded in every run).")
+@click.option("--seed", type=click.IntRange(0, MAX_SEED), help="Random seed (recorded in every run).")
 @click.option("--realtime", is_flag=True, help="Pace simulated devices to the wall clock.")
 @click.option("-v", "--verbose", count=True, help="More output (tracebacks on errors).")
 @click.option("-q", "--quiet", is_flag=True, help="Only results on stdout, no progress.")

@@ -32,7 +32,9 @@ class AppContext:
 def refuse_directory(spec, what: str) -> None:
     """BadInput when a SPEC that may name a file (a controller, a model) names a
     directory: otherwise it would be read as an expression ("unknown name")."""
-    if isinstance(spec, str) and spec.strip() and Path(spec.strip()).is_dir():
+    from pservo.store.schema import is_dir  # False for text that cannot be a path (an expression over 255 bytes)
+
+    if isinstance(spec, str) and spec.strip() and is_dir(spec.strip()):
         raise BadInput(f"{spec.strip()} is a directory, not {what}")
 
 

@@ -30,6 +30,28 @@ def _interrupted() -> None:
         sys.exit(EXIT_INTERRUPTED)
 
 
+def print_input_warnings() -> None:
+    """Show the library's :class:`~pservo.store.schema.InputWarning` (input accepted with
+    defaults) as one line ``pservo: warning: ...`` on stderr; other warnings as Python does."""
+    import warnings
+
+    from pservo.store.schema import InputWarning
+
+    if getattr(warnings.showwarning, "_pservo", False):
+        return
+    original = warnings.showwarning
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        if isinstance(category, type) and issubclass(category, InputWarning):
+            stream = sys.stderr if file is None else file
+            stream.write(f"pservo: warning: {' '.join(str(message).split())}\n")
+        else:
+            original(message, category, filename, lineno, file, line)
+
+    show._pservo = True
+    warnings.showwarning = show
+
+
 def main() -> None:
     try:
         # A run routes SIGINT and SIGTERM to its own orderly stop (pservo.runner.stopping)

@@ -20,6 +20,7 @@ import numpy as np
 
 from pservo.cli.context import AppContext, plain, refuse_directory
 from pservo.errors import BadInput, PservoError
+from pservo.store.schema import is_file
 
 FORMATS = ["table", "csv", "json"]
 #: Rows shown by ``--format table`` (csv and json give every sample).
@@ -52,7 +53,7 @@ def _is_controller_spec(spec: str) -> bool:
     text = spec.strip()
     if text in SHIPPED_CONTROLLERS:
         return True
-    if text.endswith(".toml") or Path(text).is_file():
+    if text.endswith(".toml") or is_file(text):
         return "type" in read_toml(Path(text), "model or controller")
     return False
 
@@ -170,7 +171,7 @@ def bode_cmd(app: AppContext, system_spec: str, w_min: float, w_max: float, poin
         from pservo.store.modelfile import SHIPPED_MODELS
 
         spec = system_spec.strip()
-        if spec in SHIPPED_MODELS or (Path(spec).is_file() and not _is_controller_spec(spec)):
+        if spec in SHIPPED_MODELS or (is_file(spec) and not _is_controller_spec(spec)):
             raise BadInput(f"--ts applies to controllers (pid, fopid, a controller file or a sum of k*s^a); {spec} is a model")
         ctrl = load_controller(system_spec, ts=ts)
         tf = ctrl.ideal_tf()

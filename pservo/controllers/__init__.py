@@ -22,6 +22,7 @@ from pservo.controllers.params import (
 )
 from pservo.controllers.sumofpowers import SumOfPowersController
 from pservo.errors import BadInput
+from pservo.store.schema import is_file
 
 #: Names that mean the paper's controllers.
 SHIPPED_CONTROLLERS = {
@@ -48,7 +49,7 @@ def resolve_controller_params(spec: str, ts: float | None = None) -> ControllerP
     text = spec.strip()
     if text in SHIPPED_CONTROLLERS:
         params = load_controller_params(calibration(SHIPPED_CONTROLLERS[text]))
-    elif text.endswith(".toml") or Path(text).is_file():
+    elif text.endswith(".toml") or is_file(text):
         params = load_controller_params(Path(text))
     else:
         params = params_from_terms(parse(text), text=text)
