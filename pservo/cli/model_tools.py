@@ -58,6 +58,14 @@ def _is_controller_spec(spec: str) -> bool:
     return False
 
 
+def _finite(values, what: str, hint: str = "") -> None:
+    """BadInput if a computed response is not finite (coefficients or orders so
+    extreme that float64 overflows): printing nan or inf is no result."""
+    bad = ~np.isfinite(np.asarray(values, dtype=float))
+    if bad.any():
+        raise BadInput(f"{what} is not finite at {int(bad.sum())} of {bad.size} points: it overflows float64{hint}")
+
+
 def _number(x: float) -> str:
     return repr(float(x)) if math.isfinite(x) else ("inf" if x > 0 else "-inf" if x < 0 else "nan")
 
@@ -130,7 +138,9 @@ def response_cmd(app: AppContext, plant: str, controller, kind: str, t_end: floa
         except PservoError:
             pass  # the verdict is a courtesy; the response below is what was asked
     t = dt * np.arange(n)
-    y = response(system, t, kind)
+    with np.errstate(all="ignore"):  # an overflow is reported below, as bad input
+        y = response(system, t, kind)
+    _finite(y[1:], f"the {kind} response of {system} after t = 0")  # at 0+ it may be singular (inf, shown as such)
     meta = {"system": str(system), "input": kind, "dt": dt, "t_end": float(t[-1])}
     _emit(app, fmt, {"t": t, "y": y}, meta, f"{kind} response of {system}")
     if plot is not None:
@@ -189,7 +199,10 @@ def bode_cmd(app: AppContext, system_spec: str, w_min: float, w_max: float, poin
         tf = _controller_tf(system_spec)
     else:
         tf = resolve_model(system_spec).tf
-    mag, phase = tf.bode(w)
+    with np.errstate(all="ignore"):  # an overflow or a zero system is reported below, as bad input
+        mag, phase = tf.bode(w)
+    _finite(mag, f"the frequency response of {tf}", " (a zero system has no finite gain in dB)" if not tf.num else "")
+    _finite(phase, f"the frequency response of {tf}")
     columns = {"w": w, "mag_db": mag, "phase_deg": phase}
     if impl is not None:
         columns.update({"mag_db_impl": impl[0], "phase_deg_impl": impl[1]})
