@@ -32,6 +32,7 @@ from pservo.devices import WallClockPacer
 from pservo.devices.base import Device, Sample, ValveRange
 from pservo.errors import BadInput
 from pservo.fractional import FOTF
+from pservo.store.schema import Num, check_table
 
 _FIRST_CHUNK = 1024  # samples of the step response computed at the first advance
 
@@ -49,19 +50,19 @@ def _history_dot(du: np.ndarray, g_rev: np.ndarray, n: int) -> float:
     return total
 
 
+#: a rig file's [model] section (pservo.store.schema): unit and range of each key
+MODEL_OPTION_FIELDS = {
+    "initial_position_m": Num("m", -5.0, 5.0),
+    "quantisation_m": Num("m", 0.0, 1e-2),
+    "noise_m": Num("m", 0.0, 1e-2),
+}
+
+
 def model_options(section: dict, where: str = "[model]") -> dict:
     """Device options from a rig file's [model] section: ``initial_position_m``
     (m), ``quantisation_m`` (m; 0 or absent: none), ``noise_m`` (m, standard
     deviation; 0 or absent: none). Unknown keys are bad input."""
-    allowed = {"initial_position_m", "quantisation_m", "noise_m"}
-    unknown = set(section) - allowed
-    if unknown:
-        raise BadInput(f"{where}: unknown key(s) {', '.join(sorted(unknown))} (valid: {', '.join(sorted(allowed))})")
-    out = {}
-    for key, value in section.items():
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise BadInput(f"{where}: {key} must be a number, not {value!r}")
-        out[key] = float(value)
+    out = check_table(section, MODEL_OPTION_FIELDS, where, partial=True)
     if out.get("quantisation_m") == 0.0:
         out["quantisation_m"] = None
     return out
