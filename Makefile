@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: install test demo bench clean
+.PHONY: install test test-fast demo bench clean
 
 install: $(STAMP)
 
@@ -17,6 +17,10 @@ $(STAMP): pyproject.toml
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+# the edit-test tier: everything but child processes, wall-clock pacing, CAN processes and slow tests
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -m "not slow and not subprocess and not realtime and not can_process"
 
 demo: $(STAMP)
 	$(VENV)/bin/pservo --seed 7 demo   # the seed of the README's numbers
