@@ -357,7 +357,7 @@ def test_sampled_loop_follows_the_ideal_loop():
     (test_redesign.py has the trimmed one). Measured gap 0.0203 at 1 ms,
     0.0101 at 0.5 ms: first order in ts, the hold's half-sample lag, not the
     controller's discretisation (widening its band makes it larger)."""
-    timeresp = pytest.importorskip("pservo.fractional.timeresp")
+    from pservo.fractional import timeresp
     from pservo.fractional import parse
 
     plant = parse("2.317/(s*(0.00208*s^1.717+0.02287*s^0.978+1))")

@@ -122,8 +122,7 @@ def test_describe_is_json():
 
 
 def test_fractional_model_step_matches_talbot_inversion():
-    pytest.importorskip("pservo.fractional.timeresp", reason="pservo.fractional.timeresp (engineer H1) not there yet")
-    mpmath = pytest.importorskip("mpmath")
+    import mpmath  # a test dependency (pyproject [test])
     text = "2.317/(s*(0.00208*s^1.717+0.02287*s^0.978+1))"  # the paper's H_FO(s)
     dev = ModelDevice(parse(text), seed=0, initial_position_m=0.0)
     got = _device_run(dev, [1.0] * 2100)  # a held 1 V step from t = 0: y_n = g(n ts); past two doublings
@@ -155,7 +154,7 @@ def test_textbook_step_responses(text, exact):
 def test_fractional_model_under_random_commands_matches_an_fft_superposition():
     # the device's running sum against timeresp.zoh_response (FFT convolution of
     # the same held steps): checks the superposition and its doubling chunks
-    timeresp = pytest.importorskip("pservo.fractional.timeresp")
+    from pservo.fractional import timeresp
     text = "2.317/(s*(0.00208*s^1.717+0.02287*s^0.978+1))"
     rng = np.random.default_rng(4)
     u = np.repeat(rng.uniform(-0.5, 0.5, 125), 20)  # 2500 samples
