@@ -30,6 +30,33 @@ from pathlib import Path
 
 from pservo.errors import BadInput
 from pservo.fractional import FOTF
+from pservo.store.schema import Num
+
+#: the stated range and unit of every number of a controller file (pservo.store.schema);
+#: the checks below add those between keys (lam, mu in (0, 2) for fopid, u_min < u_max, ...)
+GAIN_RANGE = 1e6
+RANGES = {
+    "kp": Num("V/m", -GAIN_RANGE, GAIN_RANGE),
+    "ki": Num("V/(m s^lam)", -GAIN_RANGE, GAIN_RANGE),
+    "kd": Num("V s^mu/m", -GAIN_RANGE, GAIN_RANGE),
+    "lam": Num("", -2.0, 2.0),
+    "mu": Num("", -2.0, 2.0),
+    "ts": Num("s", 1e-5, 0.1, why="the sample time must be 10 us .. 100 ms"),
+    "u_min": Num("V", -15.0, 15.0),
+    "u_max": Num("V", -15.0, 15.0),
+}
+IMPLEMENTATION_RANGES = {
+    "w_low": Num("rad/s", 0.0, 1e7, low_open=True),
+    "w_high": Num("rad/s", 0.0, 1e7, low_open=True),
+    "derivative_filter": Num("rad/s", 0.0, 1e7),
+    "high_gain_cap": Num("", 1.0, 1e6),
+    "tolerance_db": Num("dB", 0.0, 60.0),
+    "tolerance_deg": Num("deg", 0.0, 180.0),
+    "loop_tolerance_db": Num("dB", 0.0, 60.0),
+    "loop_t_end": Num("s", 0.0, 100.0, low_open=True),
+    "order": Num("", 1, 100_000, integer=True),
+    "memory": Num("samples", 0, 100_000, integer=True),
+}
 
 DEFAULT_TS = 1e-3  #: s
 DEFAULT_U_MIN = -5.0  #: V relative to centre (valve 0 V)
@@ -270,6 +297,15 @@ class ControllerParams:
                 f"a {kind} controller needs {', '.join(REQUIRED_KEYS[kind])}"
                 + (" (write a zero gain as 0)" if kind != "terms" else "")
             )
+        # a file's numbers: finite and in their stated ranges (the library may go beyond, e.g.
+        # redesign.py's unclamped u_min/u_max)
+        for k, v in values.items():
+            RANGES[k].check(v, k, source)
+        for name, spec in IMPLEMENTATION_RANGES.items():
+            if name in impl_data:
+                spec.check(impl_data[name], name, f"{source} [implementation]")
+        for k, _ in terms:
+            RANGES["kp"].check(k, "terms gain", source)
         params = cls(
             type=kind,
             terms=terms,
