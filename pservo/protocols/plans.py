@@ -21,22 +21,26 @@ import numpy as np
 
 from pservo.errors import BadInput
 from pservo.protocols import signals
-from pservo.protocols.files import APPROACH_FIELDS, FIELDS, ProtocolFile, check_ts
+from pservo.protocols.files import APPROACH_FIELDS, FIELDS, MAX_DURATION_S, ProtocolFile, check_ts
 
 #: the most samples a protocol may generate up front (its reference, float64):
 #: 2 GiB, 268 435 456 samples (24 h at 1 ms is 86.4 million, 0.64 GiB)
 MAX_REFERENCE_SAMPLES = 2**28
 
 
-def check_size(n: int, what: str, ts: float) -> int:
+def check_size(n: int, what: str, ts: float, *, max_s: float | None = MAX_DURATION_S) -> int:
     """BadInput, with the numbers, if a reference of ``n`` samples of ``ts`` would be
-    larger than :data:`MAX_REFERENCE_SAMPLES`; computed before anything is generated."""
+    larger than :data:`MAX_REFERENCE_SAMPLES` or last longer than ``max_s`` (default
+    24 h, the longest test); computed before anything is generated."""
     if n > MAX_REFERENCE_SAMPLES:
         raise BadInput(
             f"{what} would generate {n:,} samples ({n * 8 / 2**30:.3g} GiB of float64 for the reference alone, "
             f"{n * ts:.6g} s at ts = {ts:g} s), more than the {MAX_REFERENCE_SAMPLES:,} samples "
             f"({MAX_REFERENCE_SAMPLES * 8 / 2**30:g} GiB) a run may hold: shorten it or use a longer sample time"
         )
+    if max_s is not None and n * ts > max_s * (1 + 1e-12) + ts:
+        raise BadInput(f"{what} would last {n * ts:.6g} s ({n:,} samples of {ts:g} s), longer than the "
+                       f"{max_s:g} s ({max_s / 3600:g} h) a test may last: shorten it")
     return n
 
 
@@ -100,7 +104,7 @@ class Plan:
             raise BadInput(f"the approach from {position_m!r} m is not finite")
         n_ramp = int(min(distance / (speed * self.ts), 2.0 * MAX_REFERENCE_SAMPLES)) + 1
         n_hold = signals.whole_samples(settle, self.ts, "settle_s")
-        check_size(n_ramp + n_hold + self.n, f"the {self.kind} run with its approach", self.ts)
+        check_size(n_ramp + n_hold + self.n, f"the {self.kind} run with its approach", self.ts, max_s=None)
         ramp = signals.ramp_between(float(position_m), self.start_m, speed, self.ts)
         hold = signals.constant(n_hold, self.start_m)
         lead = np.concatenate([ramp, hold])

@@ -111,7 +111,6 @@ def execute_plan(
 
     ``controller``: a spec or a Controller; None: the plan's spec."""
     seed = draw_seed() if seed is None else int(seed)
-    runs_dir = ensure_runs_dir(runs_dir)
     control = _controller(plan.controller if controller is None else controller, plan.ts)
     if isinstance(device, Device):
         rig = getattr(device, "rig", None)
@@ -142,6 +141,7 @@ def execute_plan(
                                f"(the loop keeps them in memory): shorten it or use a longer --ts")
             if stop.requested:  # interrupted while the device opened: nothing recorded, nothing moved
                 raise KeyboardInterrupt(stop.reason)
+            runs_dir = ensure_runs_dir(runs_dir)  # made here: bad input before this leaves no folder behind
             runfile = RunFile.create(
                 runs_dir,
                 plan.kind,
