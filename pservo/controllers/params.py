@@ -264,6 +264,9 @@ class ControllerParams:
         bad = sorted(set(impl_data) - impl_known)
         if bad:
             raise BadInput(f"{source}: unknown [implementation] key(s) {', '.join(bad)}")
+        for name, spec in IMPLEMENTATION_RANGES.items():  # a file's numbers: finite, in range
+            if name in impl_data:
+                spec.check(impl_data[name], name, f"{source} [implementation]")
         impl_values = dict(impl_data)
         for name in FLOAT_KEYS:
             if isinstance(impl_values.get(name), int) and not isinstance(impl_values.get(name), bool):
@@ -273,7 +276,7 @@ class ControllerParams:
         for k, v in values.items():
             if isinstance(v, bool) or not isinstance(v, (int, float)):
                 raise BadInput(f"{source}: {k} must be a number, got {v!r}")
-            values[k] = float(v)
+            values[k] = float(RANGES[k].check(v, k, source))
         terms: tuple = ()
         if kind == "terms" and "terms" in data:
             raw = data["terms"]
@@ -282,7 +285,8 @@ class ControllerParams:
                 for t in raw
             ):
                 raise BadInput(f"{source}: 'terms' must be a list of [k, a] number pairs")
-            terms = tuple((float(k), float(a)) for k, a in raw)
+            terms = tuple((RANGES["kp"].check(k, "terms gain", source), Num("").check(a, "terms order", source))
+                          for k, a in raw)
         elif "terms" in data:
             raise BadInput(f"{source}: 'terms' is only for type \"terms\"")
         if kind == "terms" and any(k in data for k in ("kp", "ki", "kd", "lam", "mu")):
@@ -297,15 +301,7 @@ class ControllerParams:
                 f"a {kind} controller needs {', '.join(REQUIRED_KEYS[kind])}"
                 + (" (write a zero gain as 0)" if kind != "terms" else "")
             )
-        # a file's numbers: finite and in their stated ranges (the library may go beyond, e.g.
-        # redesign.py's unclamped u_min/u_max)
-        for k, v in values.items():
-            RANGES[k].check(v, k, source)
-        for name, spec in IMPLEMENTATION_RANGES.items():
-            if name in impl_data:
-                spec.check(impl_data[name], name, f"{source} [implementation]")
-        for k, _ in terms:
-            RANGES["kp"].check(k, "terms gain", source)
+        # (the ranges are the file's: the library may go beyond, e.g. redesign.py's unclamped u_min/u_max)
         params = cls(
             type=kind,
             terms=terms,
