@@ -188,10 +188,11 @@ def _scaled(value):
 
 
 @st.composite
-def mutated(draw, base: dict, extra_tables=()):
-    """``base`` (a parsed TOML file) with 1..3 hostile edits: a value replaced, a key or
-    table removed, an unknown key or table added, a table turned into a value."""
-    data = copy.deepcopy(base)
+def mutated(draw, base: str, extra_tables=()):
+    """The shipped file ``base`` (parsed) with 1..2 hostile edits: a value replaced or
+    scaled, a key or table removed, an unknown key or table added, a table turned into
+    a value. (By name, so that hypothesis's repr of the strategy stays short.)"""
+    data = copy.deepcopy(_base(base))
     for _ in range(draw(st.integers(1, 2))):
         tables = [()] + [(k,) for k, v in data.items() if isinstance(v, dict)]
         tables += [(k, k2) for k, v in data.items() if isinstance(v, dict) for k2, v2 in v.items() if isinstance(v2, dict)]
@@ -222,9 +223,14 @@ def _write(path: Path, data: dict) -> Path:
     return path
 
 
+_BASES: dict = {}
+
+
 def _base(rel: str) -> dict:
-    with open(ROOT / rel, "rb") as fh:
-        return tomllib.load(fh)
+    if rel not in _BASES:
+        with open(ROOT / rel, "rb") as fh:
+            _BASES[rel] = tomllib.load(fh)
+    return _BASES[rel]
 
 
 # expressions ----------------------------------------------------------------------
@@ -276,8 +282,8 @@ def test_fuzz_expressions_on_the_command_line(tmp_path, text, command):
 
 
 # rig files -------------------------------------------------------------------------
-RIG = _base("calibrations/laski/rig-sim.toml")
-CAN_RIG = _base("calibrations/laski/rig-can-dbc.toml")
+RIG = "calibrations/laski/rig-sim.toml"
+CAN_RIG = "calibrations/laski/rig-can-dbc.toml"
 
 
 @_settings(100)
@@ -321,7 +327,7 @@ def test_fuzz_rig_files_on_the_command_line(tmp_path, data):
 
 
 # protocol files ----------------------------------------------------------------------
-PROTOCOLS = {kind: _base(f"protocols/{kind}.toml") for kind in ("warmup", "identify-step", "identify-dft", "track")}
+PROTOCOLS = {kind: f"protocols/{kind}.toml" for kind in ("warmup", "identify-step", "identify-dft", "track")}
 
 
 def _plan(kind: str, path: Path, ref: str):
@@ -373,7 +379,7 @@ def test_fuzz_protocol_files_on_the_command_line(tmp_path, case):
 
 
 # controller files ----------------------------------------------------------------------
-CONTROLLERS = [_base("calibrations/laski/fopid.toml"), _base("calibrations/laski/pid.toml")]
+CONTROLLERS = ["calibrations/laski/fopid.toml", "calibrations/laski/pid.toml"]
 
 
 @_settings(150)
