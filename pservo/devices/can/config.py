@@ -45,6 +45,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from pservo.errors import BadInput
+from pservo.store.schema import Num
 
 LAYOUTS = ("dbc", "canopen")
 MODES = ("free", "lockstep")
@@ -114,12 +115,9 @@ class CanConfig:
 
 
 def _number(table: dict, key: str, where: str, default: float, positive: bool = True) -> float:
-    value = table.get(key, default)
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise BadInput(f"{where}: {key} must be a number, not {value!r}")
-    if positive and not value > 0:
-        raise BadInput(f"{where}: {key} must be positive, not {value!r}")
-    return float(value)
+    # through pservo.store.schema: finite, and a huge TOML integer is out of range, not an OverflowError
+    spec = Num("", 0.0, None, low_open=True) if positive else Num("")
+    return float(spec.check(table.get(key, default), key, where))
 
 
 def _string(table: dict, key: str, where: str, default: str | None = None) -> str:
