@@ -114,9 +114,10 @@ class CanConfig:
         return kwargs
 
 
-def _number(table: dict, key: str, where: str, default: float, positive: bool = True) -> float:
+def _number(table: dict, key: str, where: str, default: float, positive: bool = True, high: float | None = None,
+            unit: str = "") -> float:
     # through pservo.store.schema: finite, and a huge TOML integer is out of range, not an OverflowError
-    spec = Num("", 0.0, None, low_open=True) if positive else Num("")
+    spec = Num(unit, 0.0, high, low_open=True) if positive else Num(unit, None, high)
     return float(spec.check(table.get(key, default), key, where))
 
 
@@ -220,11 +221,11 @@ def parse_can_section(raw: dict, rig_path: Path | None = None) -> CanConfig:
         layout=layout,
         mode=mode,
         bitrate=bitrate,
-        sample_time_s=_number(section, "sample_time_s", here, 0.001),
-        heartbeat_period_s=_number(section, "heartbeat_period_s", here, 0.1),
-        command_timeout_s=_number(section, "command_timeout_s", here, 0.1),
-        reply_timeout_s=_number(section, "reply_timeout_s", here, 0.05),
-        open_timeout_s=_number(section, "open_timeout_s", here, 1.0),
+        sample_time_s=_number(section, "sample_time_s", here, 0.001, high=0.1, unit="s"),
+        heartbeat_period_s=_number(section, "heartbeat_period_s", here, 0.1, high=10.0, unit="s"),
+        command_timeout_s=_number(section, "command_timeout_s", here, 0.1, high=10.0, unit="s"),
+        reply_timeout_s=_number(section, "reply_timeout_s", here, 0.05, high=10.0, unit="s"),
+        open_timeout_s=_number(section, "open_timeout_s", here, 1.0, high=60.0, unit="s"),
         bus_options=dict(bus_options),
         signals=signals,
         dbc=dbc,
