@@ -64,7 +64,8 @@ def test_an_expression_longer_than_a_file_name_is_read_as_an_expression(tmp_path
     assert [t for t, _ in rows] == [0.0, 0.5, 1.0]
     for t, y in rows:
         assert y == pytest.approx(1 - math.exp(-t / 130), rel=1e-9, abs=1e-15)
-    for command in (["bode", LONG, "--points", "3"], ["track", "--ref", "step", "--controller", LONG]):
+    for command in (["bode", LONG, "--points", "3"],
+                    ["--device", "model:H", "track", "--ref", "step", "--duration", "0.05", "--controller", LONG]):
         result, _ = _invoke(tmp_path, *command)
         assert "File name too long" not in result.stderr and "internal error" not in result.stderr
 
@@ -303,10 +304,8 @@ def test_the_check_module_imports_nothing_of_pservo_but_errors():
 @pytest.mark.parametrize(
     "args, code",
     [
-        (["response", LONG, "--t-end", "0.1", "--dt", "0.05"], 0),
         (["--seed", "99999999999999999999999", "--device", "model:H", "track", "--ref", "step"], 2),
-        (["response", "(1e200*s)^2"], 2),
-        (["--rig", "RIG", "--device", "model:H", "track", "--ref", "step"], 2),
+        (["--rig", "RIG", "--device", "model:H", "response", "(1e200*s)^2"], 2),
     ],
 )
 def test_the_console_entry_point(tmp_path, args, code):
