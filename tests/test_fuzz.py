@@ -311,8 +311,17 @@ def test_fuzz_rig_files_load_or_refuse(tmp_path, data, device):
 def test_fuzz_can_rig_limits_are_never_guessed(tmp_path, data):
     from pservo.store.rigfile import load_rig
 
+    from pservo.devices.can.config import parse_can_section
+
     path = _write(tmp_path / "rig.toml", data)
-    ok, rig = library_call("rig files (CAN, load)", lambda: load_rig(path))
+
+    def load():
+        rig = load_rig(path)
+        if rig.kind == "can":  # and its [can] section (paths relative to the shipped file's folder)
+            parse_can_section(rig.raw, ROOT / CAN_RIG)
+        return rig
+
+    ok, rig = library_call("rig files (CAN, load)", load)
     if ok and rig.kind == "can":  # a CAN rig that loads gave every limit itself
         for key in ("position_min_m", "position_max_m", "watchdog_s", "max_error_m"):
             assert key in data["limits"] and getattr(rig.limits, key) == data["limits"][key]
