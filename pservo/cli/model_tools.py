@@ -199,9 +199,11 @@ def bode_cmd(app: AppContext, system_spec: str, w_min: float, w_max: float, poin
         tf = _controller_tf(system_spec)
     else:
         tf = resolve_model(system_spec).tf
-    with np.errstate(all="ignore"):  # an overflow or a zero system is reported below, as bad input
+    if not tf.num:
+        raise BadInput(f"the system {system_spec.strip()!r} is 0: its gain in dB is -inf at every frequency")
+    with np.errstate(all="ignore"):  # an overflow is reported below, as bad input
         mag, phase = tf.bode(w)
-    _finite(mag, f"the frequency response of {tf}", " (a zero system has no finite gain in dB)" if not tf.num else "")
+    _finite(mag, f"the frequency response of {tf}")
     _finite(phase, f"the frequency response of {tf}")
     columns = {"w": w, "mag_db": mag, "phase_deg": phase}
     if impl is not None:
