@@ -309,9 +309,8 @@ def test_fuzz_rig_files_load_or_refuse(tmp_path, data, device):
 @_settings(60)
 @given(data=mutated(CAN_RIG))
 def test_fuzz_can_rig_limits_are_never_guessed(tmp_path, data):
-    from pservo.store.rigfile import load_rig
-
     from pservo.devices.can.config import parse_can_section
+    from pservo.store.rigfile import load_rig
 
     path = _write(tmp_path / "rig.toml", data)
 

@@ -17,8 +17,8 @@ from pservo.errors import BadInput
 from pservo.fractional import FOTF, parse
 from pservo.fractional.expr import MAX_EXPRESSION_LENGTH
 from pservo.paths import calibrations_dir
+# HDF5_SIGNATURE and read_toml lived here: imported from their new home for old callers
 from pservo.store.schema import HDF5_SIGNATURE, Text, check_keys, check_table, is_dir, is_file, read_toml, table  # noqa: F401
-# (HDF5_SIGNATURE, read_toml: their old home)
 
 #: Names that mean a shipped model (the paper's, under calibrations/laski/).
 SHIPPED_MODELS = {"G": "laski/G.toml", "H": "laski/H.toml", "H_fo": "laski/H_fo.toml", "Hfo": "laski/H_fo.toml"}

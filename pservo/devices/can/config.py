@@ -40,7 +40,6 @@ DBC factor applied), or the CANopen object's raw integer.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
