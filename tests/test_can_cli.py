@@ -97,7 +97,9 @@ def test_check_without_a_node_exits_1_with_one_line(tmp_path):
 
 def test_bad_rig_exits_2(tmp_path):
     rig = tmp_path / "rig.toml"
-    rig.write_text('[device]\nkind = "can"\n[can]\ninterface = "virtual"\nchannel = "x"\nlayout = "morse"\n')
+    rig.write_text('[device]\nkind = "can"\n[can]\ninterface = "virtual"\nchannel = "x"\nlayout = "morse"\n'
+                   '[valve]\ncentre_v = 5.0\nmin_v = 0.0\nmax_v = 10.0\n'  # a CAN rig must give its valve and limits
+                   '[limits]\nposition_min_m = 0.05\nposition_max_m = 0.55\nwatchdog_s = 0.05\nmax_error_m = 0.25\n')
     for args in (["--device", "can", "--rig", str(rig), "check"], ["emulate", "--rig", str(rig)]):
         result = CliRunner().invoke(cli, args)
         assert result.exit_code == 2
