@@ -493,3 +493,37 @@ def test_fuzz_command_line_options(tmp_path, case):
     for name, value in options.items():
         args.append(f"{name}={value}")
     run_cli("command-line options", args, tmp_path / "runs")
+
+
+_MODEL_OPTIONS = {
+    "response": {"--t-end": st.sampled_from(["0.1", "1", "2"]), "--dt": st.sampled_from(["0.01", "0.05", "0.001"]),
+                 "--input": st.sampled_from(["step", "ramp", "impulse"]),
+                 "--controller": st.sampled_from(["pid", "fopid", "4", "s^0.5", "1/(s+1)"])},
+    "bode": {"--w-min": st.sampled_from(["0.01", "1", "100"]), "--w-max": st.sampled_from(["10", "1000", "1e5"]),
+             "--points": st.sampled_from(["2", "10", "50"]), "--ts": st.sampled_from(["0.001", "0.01", "1e-4"])},
+}
+
+
+@st.composite
+def model_tool_cases(draw):
+    command = draw(st.sampled_from(sorted(_MODEL_OPTIONS)))
+    system = draw(st.sampled_from(["H", "G", "H_fo", "1/(s+1)", "fopid", "pid", "2.3/(s*(0.0007*s^2+0.027*s+1))"]))
+    names = draw(st.lists(st.sampled_from(sorted(_MODEL_OPTIONS[command])), min_size=1, max_size=3, unique=True))
+    options = {name: draw(_MODEL_OPTIONS[command][name] if draw(st.integers(0, 2)) else _option_text) for name in names}
+    return command, system, options
+
+
+@_settings(12, cli=True)
+@given(case=model_tool_cases())
+def test_fuzz_model_tool_options(tmp_path, case):
+    command, system, options = case
+    try:  # a long response (many samples) is not run here: the command's own bound is 10 million
+        samples = float(options.get("--t-end", "2")) / float(options.get("--dt", "0.001"))
+        points = float(options.get("--points", "200"))
+    except ValueError:
+        samples = points = 0.0
+    if (math.isfinite(samples) and 1e5 < samples <= 1e7) or (math.isfinite(points) and 1e4 < points <= 1e6):
+        _record("model tools (bode, response)", "not run (long)")
+        return
+    args = [command, system, "--format", "csv", *(f"{name}={value}" for name, value in options.items())]
+    run_cli("model tools (bode, response)", args, tmp_path / "runs", finite_csv=True)

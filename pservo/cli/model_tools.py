@@ -124,9 +124,9 @@ def response_cmd(app: AppContext, plant: str, controller, kind: str, t_end: floa
     _positive("--dt", dt)
     if dt > t_end:
         raise BadInput(f"--dt {dt:g} s is longer than --t-end {t_end:g} s")
+    if t_end / dt > 10_000_000:  # before counting: t_end / dt may be 1e300
+        raise BadInput(f"{t_end / dt + 1:.6g} samples is too many (at most 10 000 000): raise --dt or lower --t-end")
     n = int(math.floor(t_end / dt * (1 + 1e-12))) + 1
-    if n > 10_000_000:
-        raise BadInput(f"{n} samples is too many (at most 10 000 000): raise --dt or lower --t-end")
     tf = resolve_model(plant).tf
     system = tf
     if controller is not None:
