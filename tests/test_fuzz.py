@@ -520,7 +520,7 @@ def test_fuzz_model_tool_options(tmp_path, case):
     try:  # a long response (many samples) is not run here: the command's own bound is 10 million
         samples = float(options.get("--t-end", "2")) / float(options.get("--dt", "0.001"))
         points = float(options.get("--points", "200"))
-    except ValueError:
+    except (ValueError, ZeroDivisionError):
         samples = points = 0.0
     if (math.isfinite(samples) and 1e5 < samples <= 1e7) or (math.isfinite(points) and 1e4 < points <= 1e6):
         _record("model tools (bode, response)", "not run (long)")
