@@ -95,7 +95,10 @@ def tune_cmd(app: AppContext, model, controller, output, map_file, ts, u_max, ms
 def report_cmd(app: AppContext, runs, fmt, figures):
     """Tables of runs in the paper's Table 1 layout (ISE per reference and controller)."""
     from pservo.analysis import report
+    from pservo.cli.sweep_tools import report_sweeps
 
+    if report_sweeps(app, runs, fmt, figures):  # sweep results files (pservo sweep)
+        return
     rows = report.rows_of(runs)
     if fmt == "json":
         click.echo(report.to_json(rows))

@@ -90,6 +90,45 @@ def sweep_cmd(app: AppContext, spec_file, output, scheduler, workers, resume, ch
     app.out.print(str(summary.path))
 
 
+def report_sweeps(app: AppContext, paths, fmt: str, figures) -> bool:
+    """``pservo report`` on sweep results files: False if none of ``paths`` is one."""
+    from pservo.errors import BadInput
+    from pservo.sweep.results import SweepResults, is_sweep_file
+
+    sweeps = [p for p in paths if is_sweep_file(p)]
+    if not sweeps:
+        return False
+    if len(sweeps) != len(paths):
+        raise BadInput("report sweep results and run files separately (both were given)")
+    from rich.table import Table
+    from rich.text import Text
+
+    from pservo.analysis import sweepreport
+
+    results = [SweepResults(p) for p in sweeps]
+    for res in results:
+        if res.interrupted:
+            click.echo(f"pservo: warning: {res.path} is an interrupted sweep: reported as far as it got", err=True)
+    if fmt == "json":
+        click.echo(sweepreport.to_json(results))
+    elif fmt == "csv":
+        click.echo(sweepreport.to_csv(results), nl=False)
+    else:
+        for res in results:
+            for t in sweepreport.tables(res):
+                table = Table(title=Text(t.title), header_style="bold")
+                for i, col in enumerate(t.columns):
+                    table.add_column(Text(str(col)), justify="left" if i in (0, len(t.columns) - 1) else "right",
+                                     overflow="fold")
+                for row in t.rows:
+                    table.add_row(*(Text(str(cell)) for cell in row))
+                app.out.print(table)
+    if figures is not None:
+        written = [p for res in results for p in sweepreport.figures(res, figures)]
+        app.err.print(f"{len(written)} figure(s) in {plain(figures)}")
+    return True
+
+
 def _sigterm(signum, frame):
     raise KeyboardInterrupt
 
