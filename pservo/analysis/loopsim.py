@@ -13,7 +13,8 @@ exponential; Van Loan, IEEE TAC 23, 1978). A fractional model keeps its exact
 sampled pulse response g_m (:func:`pservo.fractional.timeresp.zoh_pulse_response`)
 for lags m < ``NEAR_SAMPLES`` (direct sum), and beyond that a sum of decaying
 exponentials c_j e^{-l_j (m - L) ts} (l_0 = 0: the integrator), fitted by linear
-least squares to g over lags up to the horizon with rates log-spaced over
+least squares to g over lags up to the horizon (on 400 log-spaced lags, each
+weighted by the root of the lags it stands for) with rates log-spaced over
 [0.3 / horizon, 3 / (L ts)] (a completely monotone tail, once the resonance
 has died out, is well represented so: Beylkin and Monzon, Appl. Comput.
 Harmon. Anal. 28, 2010, 131-149). Each exponential is one recursive state.
@@ -129,27 +130,72 @@ class SampledPlant:
     horizon: int  #: samples the tail was fitted over (0: exact at any length)
 
 
+#: Lags of the tail at which the pulse response is evaluated for the fit (log-spaced).
+TAIL_FIT_LAGS = 400
+_PLANTS: dict = {}
+_PLANTS_MAX = 64
+
+
 def discretise_plant(tf: FOTF, ts: float, horizon_samples: int | None = None) -> SampledPlant:
-    """The plant (valve V -> position m) sampled for a held input; see the module doc."""
+    """The plant (valve V -> position m) sampled for a held input; see the module doc.
+
+    Cached (the last 64 plants by their terms, ts and horizon, up to a
+    constant factor): a sweep or a tuner that meets the same plant again, or
+    the same plant times a gain, pays nothing. A fractional plant's
+    tail is fitted on ``TAIL_FIT_LAGS`` log-spaced lags, each weighted by the
+    square root of the lags it stands for, which approximates the
+    least-squares fit over every lag (the sum over lags as a quadrature) at
+    about a twentieth of the Laplace inversions: measured for H_FO at 1 ms,
+    530 -> 105 ms under load (of which 85 ms is the pole search of
+    pservo.fractional.timeresp), step-response error over 30 s 5.7e-7 both
+    (bench/sweep.py prints it)."""
     if not (ts > 0 and math.isfinite(ts)):
         raise BadInput(f"sample time must be positive, not {ts}")
     if not tf.is_strictly_proper:
         raise BadInput(f"the plant {tf} must be strictly proper (no direct feed-through from valve to position)")
+    # k H and H share everything but the factor k: cache the plant with its numerator's
+    # first coefficient 1 and scale (a population of gains costs one discretisation)
+    k = float(tf.num[0][0])
+    key = (tuple((c / k, e) for c, e in tf.num), tf.den, float(ts), horizon_samples)
+    unit = _PLANTS.get(key)
+    if unit is None:
+        unit = _discretise(FOTF(key[0], tf.den), ts, horizon_samples)
+        if len(_PLANTS) >= _PLANTS_MAX:
+            _PLANTS.pop(next(iter(_PLANTS)))
+        _PLANTS[key] = unit
+    if k == 1.0:
+        return unit
+    ss = unit.ss
+    return SampledPlant(DiscreteSS(ss.a, ss.b, ss.c * k, ss.d * k), unit.near * k, unit.decay, unit.weight * k,
+                        unit.horizon)
+
+
+def _discretise(tf: FOTF, ts: float, horizon_samples: int | None) -> SampledPlant:
     empty = np.zeros(0)
     if tf.is_integer_order:
         num, den = tf.num_den_polys()
         a, b, c, d = scipy.signal.tf2ss(num, den)
         return SampledPlant(_zoh(a, b, c, d, ts), empty, empty, empty, 0)
-    from pservo.fractional.timeresp import zoh_pulse_response
+    from pservo.fractional.timeresp import step_response
 
     n = int(horizon_samples or round(HORIZON_S / ts))
     near_n = min(NEAR_SAMPLES, n // 2)
-    g = zoh_pulse_response(tf, n, ts)
-    lag = np.arange(near_n, n)
+    # the lags of the fit: log-spaced over [near_n, n), unique, with the lags each stands for
+    lag = np.unique(np.round(np.geomspace(near_n, n - 1, TAIL_FIT_LAGS)).astype(np.int64))
+    edges = np.r_[near_n, 0.5 * (lag[1:] + lag[:-1]), n]
+    span = np.diff(edges)
+    # g[m] = S(m ts) - S((m-1) ts): S at 0..near_n and at every fit lag and the one before
+    times = np.unique(np.r_[np.arange(near_n + 1), lag, lag - 1])
+    s_at = step_response(tf, ts * times.astype(float))
+    index = {int(m): i for i, m in enumerate(times)}
+    s0 = s_at[: near_n + 1]
+    near = np.diff(s0, prepend=0.0)[:near_n]
+    g_fit = np.array([s_at[index[int(m)]] - s_at[index[int(m) - 1]] for m in lag])
     rates = np.r_[0.0, np.logspace(math.log10(0.3 / (n * ts)), math.log10(3.0 / (near_n * ts)), TAIL_TERMS)]
+    w = np.sqrt(span)
     basis = np.exp(-np.outer((lag - near_n) * ts, rates))
-    weight, *_ = np.linalg.lstsq(basis, g[near_n:], rcond=None)
-    return SampledPlant(_EMPTY, np.ascontiguousarray(g[:near_n]), np.exp(-rates * ts), weight, n)
+    weight, *_ = np.linalg.lstsq(basis * w[:, None], g_fit * w, rcond=None)
+    return SampledPlant(_EMPTY, np.ascontiguousarray(near), np.exp(-rates * ts), weight, n)
 
 
 def plant_error(tf: FOTF, ts: float, plant: SampledPlant, n: int) -> float:
