@@ -102,11 +102,15 @@ class TuneResult:
     implementation: object = None  #: the controller file's implementation (before/after use it)
     ms_before: float = math.nan  #: maximum sensitivity at the start
     ms_after: float = math.nan  #: maximum sensitivity tuned
+    criterion: str = "ise"  #: what ise_before/ise_after hold (see CRITERIA)
+    optima: list = field(default_factory=list)  #: (gains, search cost) of every start
+    percentile: float | None = None  #: robust tuning: the percentile over the population
 
     def params(self, ts: float, u_min: float, u_max: float):
         """The tuned controller's parameters (for pservo.controllers.save_controller_file)."""
         p = self.gains.params(ts, u_min, u_max, self.implementation)
-        return p.replace(description=f"pservo tune: {self.controller} for minimum ISE")
+        what = self.criterion.upper() if self.percentile is None else f"p{self.percentile:g} {self.criterion.upper()} over a population"
+        return p.replace(description=f"pservo tune: {self.controller} for minimum {what}")
 
 
 def search_implementation(controller: str):
@@ -142,20 +146,58 @@ def max_sensitivity(plant: FOTF, params, points: int = 400, grid=None) -> float:
     return float(np.max(1.0 / np.abs(1.0 + controller_freqresp(params, w) * hz)))
 
 
-class _Cost:
-    """cost(g) = sum ISE_ref(g) / ISE_ref(norm) + Ms penalty; counts evaluations."""
+#: Criteria of ``tune --criterion`` (FOMCON's set): integrals of the error e = r - y over the reference.
+CRITERIA = ("ise", "iae", "itse", "itae")
 
-    def __init__(self, loop: Loop, refs: dict, norm: dict, implementation, ms_max: float = math.inf):
+
+def criterion_value(criterion: str, loop: Loop, params, r: np.ndarray) -> float:
+    """ISE = ts sum e^2 (the loop kernel's own sum), IAE = ts sum |e|, ITSE = ts sum t e^2,
+    ITAE = ts sum t |e| with t = n ts from the reference's start (rectangle sums; m, s)."""
+    if criterion == "ise":
+        return loop.ise(params, r)
+    res = loop.simulate(params, r)
+    e = r - res.y
+    if not np.all(np.isfinite(e)):
+        return math.inf
+    ts = loop.ts
+    t = ts * np.arange(len(r))
+    if criterion == "iae":
+        return ts * float(np.sum(np.abs(e)))
+    if criterion == "itse":
+        return ts * float(np.dot(t, e * e))
+    if criterion == "itae":
+        return ts * float(np.dot(t, np.abs(e)))
+    raise BadInput(f"unknown criterion {criterion!r} (valid: {', '.join(CRITERIA)})")
+
+
+class _Cost:
+    """cost(g) = sum_ref J_ref(g) / J_ref(norm) + Ms penalty; counts evaluations.
+
+    J_ref is the criterion on reference ref; over a population of loops it is
+    the ``percentile`` of the criterion across the population (the robust cost)."""
+
+    def __init__(self, loop: Loop, refs: dict, norm: dict, implementation, ms_max: float = math.inf,
+                 criterion: str = "ise", population=None, percentile: float = 90.0):
         self.loop, self.refs, self.norm = loop, refs, norm
         self.implementation = implementation
         self.ms_max = ms_max
+        self.criterion = criterion
+        self.population = population  #: list of Loop, or None: the nominal loop alone
+        self.percentile = percentile
         self.grid = _ms_grid(loop.plant_tf, loop.ts)
         self.evaluations = 0
 
     def ise(self, g: Gains) -> dict:
+        """J_ref per reference (the criterion; the name is kept from ISE-only days)."""
         self.evaluations += 1
         params = g.params(self.loop.ts, self.loop.u_min, self.loop.u_max, self.implementation)
-        return {name: self.loop.ise(params, r) for name, r in self.refs.items()}
+        if self.population is None:
+            return {name: criterion_value(self.criterion, self.loop, params, r) for name, r in self.refs.items()}
+        out = {}
+        for name, r in self.refs.items():
+            values = np.array([criterion_value(self.criterion, lp, params, r) for lp in self.population])
+            out[name] = float(np.percentile(values, self.percentile)) if np.all(np.isfinite(values)) else math.inf
+        return out
 
     def __call__(self, g: Gains) -> float:
         values = self.ise(g)
@@ -190,6 +232,11 @@ def tune(
     max_evals: int = 600,
     implementation=None,
     ms_max: float = MS_MAX,
+    criterion: str = "ise",
+    population=None,
+    percentile: float = 90.0,
+    starts: int = 1,
+    seed: int = 0,
 ) -> TuneResult:
     """Tune a ``"pid"`` or ``"fopid"`` controller for ``plant`` (valve V -> m).
 
@@ -198,62 +245,99 @@ def tune(
     PID gains the FOPID starts from (``"fopid"``: a PID tuned first by default).
     ``max_evals`` bounds each Nelder-Mead stage. ``implementation``: that of
     the controller file (pservo.controllers.params.Implementation; the type's
-    default if None); ISE before and after are computed with it. ``ms_max``:
-    the bound on the maximum sensitivity (math.inf: ISE alone).
+    default if None); the criterion before and after is computed with it. ``ms_max``:
+    the bound on the maximum sensitivity of the loop on ``plant`` (math.inf: the criterion alone).
+    ``criterion``: one of :data:`CRITERIA`. ``population``: plants (FOTF) to
+    tune over instead of ``plant`` alone: the cost per reference is then the
+    ``percentile`` of the criterion across them (robust tuning; ``plant`` is
+    the nominal one, for the start and the Ms bound). ``starts``: the search
+    is run from the start and from ``starts - 1`` more, its log-gains moved
+    by up to +-0.5 decade (uniform, numpy Generator seeded with ``seed``);
+    the best is kept and every start's optimum is in ``result.optima``.
     """
     if controller not in ("pid", "fopid"):
         raise BadInput(f"unknown controller type {controller!r}: expected pid or fopid")
+    if criterion not in CRITERIA:
+        raise BadInput(f"unknown criterion {criterion!r} (valid: {', '.join(CRITERIA)})")
     if not refs:
         raise BadInput("no references to tune on")
+    if not (isinstance(starts, int) and starts >= 1):
+        raise BadInput(f"starts must be a positive integer, not {starts!r}")
+    if not 0.0 <= percentile <= 100.0:
+        raise BadInput(f"the percentile must be within 0..100, not {percentile}")
     t0 = time.perf_counter()
     if implementation is None:
         from pservo.controllers.params import PID_IMPLEMENTATION, Implementation
 
         implementation = PID_IMPLEMENTATION if controller == "pid" else Implementation()
     loop = Loop(plant, ts, u_min, u_max)
+    loops = None if population is None else [Loop(p, ts, u_min, u_max) for p in population]
+    if loops is not None and not loops:
+        raise BadInput("the population to tune over is empty")
     evaluations = 0
     stages = []
     if start is None:
         start = pid_start(plant)
         if controller == "fopid":
-            pid = tune(plant, "pid", refs, ts, u_min=u_min, u_max=u_max, max_evals=max_evals, ms_max=ms_max)
+            pid = tune(plant, "pid", refs, ts, u_min=u_min, u_max=u_max, max_evals=max_evals, ms_max=ms_max,
+                       criterion=criterion, population=population, percentile=percentile)
             stages.extend(pid.stages)
             evaluations += pid.evaluations
             start = pid.gains
     start = Gains(start.kp, start.ki, start.kd, 1.0, 1.0) if controller == "pid" else start
     if min(start.kp, start.ki, start.kd) <= 0:
         raise BadInput(f"start gains must be positive: {start}")
-    search = _Cost(loop, refs, {k: 1.0 for k in refs}, search_implementation(controller))
+    kw = dict(criterion=criterion, population=loops, percentile=percentile)
+    search = _Cost(loop, refs, {k: 1.0 for k in refs}, search_implementation(controller), **kw)
     norm = search.ise(start)
     if not all(math.isfinite(v) and v > 0 for v in norm.values()):
         raise RunFailed(f"the loop diverges at the start gains {start.expression()} on {plant}")
-    cost = _Cost(loop, refs, norm, search.implementation, ms_max)
+    cost = _Cost(loop, refs, norm, search.implementation, ms_max, **kw)
 
     def gains_of(x, lam, mu):
         return Gains(math.exp(x[0]), math.exp(x[1]), math.exp(x[2]), lam, mu)
 
-    x = np.log([start.kp, start.ki, start.kd])
-    lam, mu = start.lam, start.mu
-    if controller == "pid":
-        x, c = _minimise(lambda z: cost(gains_of(z, 1.0, 1.0)), x, _log_bounds(start), max_evals)
-        stages.append(("kp ki kd", c))
-    else:
-        fixed = x.copy()
-        o, c = _minimise(lambda z: cost(gains_of(fixed, z[0], z[1])), np.array([min(lam, 0.999), mu]),
-                         [LAM_BOUNDS, MU_BOUNDS], max_evals)
-        lam, mu = float(o[0]), float(o[1])
-        stages.append(("lambda mu", c))
-        z0 = np.r_[x, lam, mu]
-        bounds = _log_bounds(start) + [LAM_BOUNDS, MU_BOUNDS]
-        z, c = _minimise(lambda z: cost(gains_of(z[:3], z[3], z[4])), z0, bounds, max_evals)
-        x, lam, mu = z[:3], float(z[3]), float(z[4])
-        stages.append(("all five", c))
-    gains = gains_of(x, lam, mu)
+    bounds3 = _log_bounds(start)
+
+    def search_from(s0: Gains):
+        x = np.clip(np.log([s0.kp, s0.ki, s0.kd]), [b[0] for b in bounds3], [b[1] for b in bounds3])
+        lam, mu = s0.lam, s0.mu
+        out = []
+        if controller == "pid":
+            x, c = _minimise(lambda z: cost(gains_of(z, 1.0, 1.0)), x, bounds3, max_evals)
+            out.append(("kp ki kd", c))
+        else:
+            fixed = x.copy()
+            o, c = _minimise(lambda z: cost(gains_of(fixed, z[0], z[1])), np.array([min(lam, 0.999), mu]),
+                             [LAM_BOUNDS, MU_BOUNDS], max_evals)
+            lam, mu = float(o[0]), float(o[1])
+            out.append(("lambda mu", c))
+            z0 = np.r_[x, lam, mu]
+            z, c = _minimise(lambda z: cost(gains_of(z[:3], z[3], z[4])), z0, bounds3 + [LAM_BOUNDS, MU_BOUNDS],
+                             max_evals)
+            x, lam, mu = z[:3], float(z[3]), float(z[4])
+            out.append(("all five", c))
+        return gains_of(x, lam, mu), c, out
+
+    rng = np.random.default_rng(seed)
+    origins = [start]
+    for _ in range(starts - 1):
+        d = rng.uniform(-0.5, 0.5, 3) * math.log(10.0)
+        origins.append(Gains(start.kp * math.exp(d[0]), start.ki * math.exp(d[1]), start.kd * math.exp(d[2]),
+                             start.lam, start.mu))
+    optima = []
+    for k, s0 in enumerate(origins):
+        g, c, st = search_from(s0)
+        optima.append((g, c))
+        if k == 0 or c < best[1]:
+            best = (g, c, st)
+    gains = best[0]
+    stages.extend(best[2] if starts == 1 else [(f"{name} (best of {starts} starts)", c) for name, c in best[2]])
     # Before and after with the implementation the controller file will carry.
-    final = _Cost(loop, refs, norm, implementation, ms_max)
+    final = _Cost(loop, refs, norm, implementation, ms_max, **kw)
     before = final.ise(start)
     after = final.ise(gains)
-    # reported cost: normalised by the start's ISE with this implementation (so the start is len(refs))
+    # reported cost: normalised by the start's criterion with this implementation (so the start is len(refs))
     cost_before = float(len(before))
     cost_after = sum(after[k] / before[k] for k in after)
     ms = [max_sensitivity(plant, g.params(ts, u_min, u_max, implementation), grid=final.grid) for g in (start, gains)]
@@ -265,9 +349,25 @@ def tune(
         raise RunFailed(f"the {controller} tuning diverged (cost {cost_after:g} against {cost_before:g} at the start)")
     if not check_loop_stable(plant, gains):
         stages.append(("stability test undecided", cost_after))
-    return TuneResult(controller, start, gains, before, after, cost_before, cost_after,
-                      evaluations + search.evaluations + cost.evaluations + final.evaluations,
-                      time.perf_counter() - t0, stages, implementation, ms[0], ms[1])
+    result = TuneResult(controller, start, gains, before, after, cost_before, cost_after,
+                        evaluations + search.evaluations + cost.evaluations + final.evaluations,
+                        time.perf_counter() - t0, stages, implementation, ms[0], ms[1])
+    result.criterion, result.optima = criterion, optima
+    result.percentile = percentile if population is not None else None
+    return result
+
+
+def optimum_spread(result: TuneResult, within: float = 0.01) -> dict:
+    """Over the starts whose (search) cost is within ``within`` (relative) of the
+    best: how many, and per gain (min, max, max/min - 1). A flat cost shows as
+    gains that differ a lot at equal cost."""
+    best = min(c for _, c in result.optima)
+    near = [g for g, c in result.optima if c <= best * (1 + within) + 1e-300]
+    out = {"starts": len(result.optima), "near_best": len(near)}
+    for name in ("kp", "ki", "kd", "lam", "mu"):
+        v = [getattr(g, name) for g in near]
+        out[name] = (min(v), max(v), max(v) / min(v) - 1.0 if min(v) > 0 else math.inf)
+    return out
 
 
 def check_loop_stable(plant: FOTF, gains: Gains) -> bool:
@@ -315,10 +415,22 @@ def tune_model(
     protocol=None,
     map_points: int = 15,
     ms_max: float = MS_MAX,
+    criterion: str = "ise",
+    starts: int = 1,
+    seed: int = 0,
+    population=None,
+    percentile: float = 90.0,
+    refs_names=TRACK_REFS,
 ) -> tuple[TuneResult, "Path", "Path | None"]:
     """``pservo tune``: tune on a model (file, shipped name or expression), write
     the controller file (pservo.controllers.save_controller_file) and, with
     ``map_path``, the ISE map over lambda-mu around the tuned gains (PNG).
+
+    ``population`` (plants, FOTF): robust tuning: the ``percentile`` of the
+    criterion over them is minimised; the result's ``nominal`` is the
+    nominal tuning (the model alone) with the same starts, and ``robust_table``
+    gives, for both gains, the criterion on the model and the percentile over
+    the population per reference.
 
     The model must map the valve (V) to the position (m): a set-point model such
     as G(s) is bad input. Files are written only once the tuning succeeded.
@@ -332,8 +444,21 @@ def tune_model(
     if model.input.get("name") == "reference":
         raise BadInput(f"{model_spec} is a closed-loop model (set point -> position); tuning needs valve -> position")
     step_ts = ts if ts is not None else 1e-3
-    refs = track_references(step_ts, protocol)
-    result = tune(model.tf, controller, refs, step_ts, u_min=u_min, u_max=u_max, ms_max=ms_max)
+    refs = track_references(step_ts, protocol, refs_names)
+    kw = dict(u_min=u_min, u_max=u_max, ms_max=ms_max, criterion=criterion, starts=starts, seed=seed)
+    result = tune(model.tf, controller, refs, step_ts, population=population, percentile=percentile, **kw)
+    if population is not None:
+        nominal = tune(model.tf, controller, refs, step_ts, **kw)
+        result.nominal = nominal
+        loop = Loop(model.tf, step_ts, u_min, u_max)
+        members = [Loop(p, step_ts, u_min, u_max) for p in population]
+        table = {}
+        for label, r in (("nominal", nominal), ("robust", result)):
+            on_model = _Cost(loop, refs, {k: 1.0 for k in refs}, r.implementation, criterion=criterion)
+            over = _Cost(loop, refs, {k: 1.0 for k in refs}, r.implementation, criterion=criterion,
+                         population=members, percentile=percentile)
+            table[label] = {"model": on_model.ise(r.gains), "population": over.ise(r.gains)}
+        result.robust_table = table
     out = Path(out_path) if out_path is not None else Path(f"{controller}-tuned.toml")
     params = result.params(step_ts, u_min, u_max)
     map_file = None

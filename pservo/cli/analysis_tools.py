@@ -56,34 +56,107 @@ def fit_cmd(app: AppContext, run, method, output):
               help="Controller file to write (default ./<controller>-tuned.toml).")
 @click.option("--map", "map_file", type=click.Path(dir_okay=False, path_type=Path),
               help="Also draw the ISE over the lambda-mu plane (PNG), the paper's Fig. 6.")
+@click.option("--map-points", type=click.IntRange(3, 1001), default=15, show_default=True,
+              help="Grid points of the map each way; above 15 the map runs as a sweep on a local Dask cluster "
+                   "(results beside the PNG, for pservo report).")
 @click.option("--ts", type=click.FloatRange(1e-5, 0.1), help="Sample time (s); default 1 ms.")
 @click.option("--u-max", type=click.FloatRange(0.01, 5.0), default=5.0, show_default=True,
               help="Valve saturation (V either side of centre).")
 @click.option("--ms-max", type=click.FloatRange(1.05, None), default=2.0, show_default=True,
-              help="Bound on the loop's maximum sensitivity (robustness); a large value tunes for ISE alone.")
+              help="Bound on the loop's maximum sensitivity (robustness); a large value tunes for the criterion alone.")
+@click.option("--criterion", type=click.Choice(["ise", "iae", "itse", "itae"]), default="ise", show_default=True,
+              help="Integral of the error to minimise (summed over the references, each relative to the start's).")
+@click.option("--starts", type=click.IntRange(1, 100), default=4, show_default=True,
+              help="Multi-start: the search from the start and from starts-1 more drawn with --seed (default 0); "
+                   "the best is kept and the spread of the optima printed.")
+@click.option("--robust", "robust_spec", type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              help="A sweep file whose cases (plant_gain, plant_time_scale) are the population to tune over.")
+@click.option("--percentile", type=click.FloatRange(0, 100), default=90.0, show_default=True,
+              help="With --robust: the percentile of the criterion over the population that is minimised.")
 @click.option("--protocol", metavar="NAME|FILE", help="Track protocol giving the references (default the shipped one).")
 @click.pass_obj
-def tune_cmd(app: AppContext, model, controller, output, map_file, ts, u_max, ms_max, protocol):
-    """Tune a PID or PI^lambda D^mu on a model (valve -> position) for minimum ISE."""
-    from pservo.analysis.tune import tune_model
+def tune_cmd(app: AppContext, model, controller, output, map_file, map_points, ts, u_max, ms_max, criterion, starts,
+             robust_spec, percentile, protocol):
+    """Tune a PID or PI^lambda D^mu on a model (valve -> position) for minimum ISE (or --criterion),
+    on the model or, with --robust, over a population of models."""
+    from pservo.analysis.tune import TRACK_REFS, optimum_spread, tune_model
     from pservo.store.modelfile import resolve_model
 
-    if not resolve_model(model).tf.num:  # bad input first, before any progress line
+    tf = resolve_model(model).tf
+    if not tf.num:  # bad input first, before any progress line
         raise BadInput(f"the model {model} is zero: the valve does not move the position, there is nothing to tune")
-    app.err.print(f"tuning {controller} on {plain(model)} (sine, step, ramp, multistep; valve +-{u_max:g} V) ...")
-    result, path, map_path = tune_model(model, controller, output, map_file, ts=ts, u_min=-u_max, u_max=u_max,
-                                        protocol=protocol, ms_max=ms_max)
+    population, refs = None, TRACK_REFS
+    if robust_spec is not None:
+        from pservo.sweep import load_spec
+        from pservo.sweep.simulate import population as population_of
+
+        spec = load_spec(robust_spec)
+        population, refs = population_of(spec, tf), spec.references
+    seed = app.seed if app.seed is not None else 0
+    crit = criterion.upper()
+    what = f"p{percentile:g} of {crit} over {len(population)} plants" if population else crit
+    app.err.print(f"tuning {controller} on {plain(model)} for minimum {what} ({', '.join(refs)}; valve +-{u_max:g} V; "
+                  f"{starts} start(s), seed {seed}) ...")
+    sweep_map = map_file is not None and map_points > 15
+    result, path, map_path = tune_model(model, controller, output, None if sweep_map else map_file, ts=ts,
+                                        u_min=-u_max, u_max=u_max, protocol=protocol, ms_max=ms_max,
+                                        map_points=map_points, criterion=criterion, starts=starts, seed=seed,
+                                        population=population, percentile=percentile, refs_names=refs)
     table = Table(title=f"{controller} tuned: {result.gains.expression()}", header_style="bold")
     table.add_column("reference")
-    table.add_column("ISE before (m^2 s)", justify="right")
-    table.add_column("ISE after (m^2 s)", justify="right")
+    label = f"p{percentile:g} {crit}" if population else crit
+    table.add_column(f"{label} before", justify="right")
+    table.add_column(f"{label} after", justify="right")
     for ref in result.ise_after:
         table.add_row(ref, _g(result.ise_before[ref]), _g(result.ise_after[ref]))
-    table.add_row("cost (sum of ISE / ISE at start)", _g(result.cost_before), _g(result.cost_after))
+    table.add_row(f"cost (sum of {crit} / {crit} at start)", _g(result.cost_before), _g(result.cost_after))
     table.add_row("max sensitivity Ms", _g(result.ms_before, 3), _g(result.ms_after, 3))
     table.caption = (f"start {result.start.expression()}; {result.evaluations} loop simulations in "
                      f"{result.seconds:.1f} s; controller file {path}" + (f"; map {map_path}" if map_path else ""))
     app.out.print(table)
+    if population is not None:
+        _robust_table(app, result, crit, percentile, ms_max)
+    if starts > 1:
+        sp = optimum_spread(result)
+        spread = Table(title=f"spread of the optimum: {sp['near_best']} of {sp['starts']} starts within 1 % "
+                             f"of the best cost", header_style="bold")
+        for col in ("gain", "min", "max", "max/min - 1"):
+            spread.add_column(col, justify="left" if col == "gain" else "right")
+        names = ("kp", "ki", "kd") if controller == "pid" else ("kp", "ki", "kd", "lam", "mu")
+        for name in names:
+            lo, hi, rel = sp[name]
+            spread.add_row(name, _g(lo, 6), _g(hi, 6), f"{rel:.2e}")
+        costs = sorted(c for _, c in result.optima)
+        spread.caption = "search costs of the starts: " + ", ".join(_g(c, 6) for c in costs)
+        app.out.print(spread)
+    if sweep_map:
+        from pservo.cli.sweep_tools import _SweepView
+        from pservo.analysis.figures import ise_map_figure
+        from pservo.sweep.maps import map_sweep
+
+        step_ts = ts if ts is not None else 1e-3
+        with _SweepView(app) as view:
+            lam, mu, values, results = map_sweep(model, result.gains, step_ts, -u_max, u_max, map_points, map_file,
+                                                 references=refs, protocol=protocol, progress=view)
+        out = ise_map_figure(lam, mu, values, map_file, best=(result.gains.lam, result.gains.mu))
+        app.err.print(f"map {plain(out)} ({map_points} x {map_points} sweep, results {plain(results)})")
+
+
+def _robust_table(app: AppContext, result, crit: str, percentile: float, ms_max: float) -> None:
+    nominal = result.nominal
+    t = Table(title=f"nominal and robust gains (robust: minimum p{percentile:g} of {crit} over the population; "
+                    f"Ms <= {ms_max:g} on the model)", header_style="bold")
+    for col in ("", "nominal", "robust"):
+        t.add_column(col, justify="left" if not col else "right")
+    for name in ("kp", "ki", "kd", "lam", "mu"):
+        t.add_row(name, _g(getattr(nominal.gains, name), 6), _g(getattr(result.gains, name), 6))
+    t.add_row("Ms on the model", _g(nominal.ms_after, 3), _g(result.ms_after, 3))
+    table = result.robust_table
+    for ref in result.ise_after:
+        t.add_row(f"{ref}: {crit} on the model", _g(table["nominal"]["model"][ref]), _g(table["robust"]["model"][ref]))
+        t.add_row(f"{ref}: p{percentile:g} {crit} over the population", _g(table["nominal"]["population"][ref]),
+                  _g(table["robust"]["population"][ref]))
+    app.out.print(t)
 
 
 @click.command("report")

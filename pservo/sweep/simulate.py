@@ -39,6 +39,9 @@ class Context:
     model: object = None  #: the resolved model (model devices)
     model_section: dict | None = None
     sim_section: dict | None = None
+    loops: dict | None = None  #: engine loopsim: Loop per (plant gain, quantisation)
+    references: dict | None = None  #: engine loopsim: ref -> reference relative to its start (m)
+    starts: dict | None = None
 
 
 def prepare(spec) -> Context:
@@ -86,6 +89,42 @@ def prepare(spec) -> Context:
     return ctx
 
 
+def plant_of(tf, gain: float = 1.0, time_scale: float = 1.0):
+    """The model times ``gain``, on a time axis stretched by ``time_scale``:
+    gain * H(time_scale * s) (each term c s^a becomes c time_scale^a s^a); a
+    time scale of 2 makes every time constant twice as long (a heavier load)."""
+    from pservo.fractional import FOTF
+
+    if not (gain > 0 and math.isfinite(gain)):
+        raise BadInput(f"plant_gain must be positive, not {gain}")
+    if not (time_scale > 0 and math.isfinite(time_scale)):
+        raise BadInput(f"plant_time_scale must be positive, not {time_scale}")
+    if time_scale != 1.0:
+        tf = FOTF([(c * time_scale**a, a) for c, a in tf.num], [(c * time_scale**a, a) for c, a in tf.den])
+    return tf if gain == 1.0 else tf * float(gain)
+
+
+def population(spec, tf) -> list:
+    """The plants of a sweep's cases (plant_gain, plant_time_scale applied to ``tf``):
+    the population of ``tune --robust``. BadInput if the sweep varies anything else."""
+    from pservo.sweep.cases import case_values
+
+    others = [v.name for v in spec.vary if v.param not in ("plant_gain", "plant_time_scale")]
+    if others:
+        raise BadInput(f"{spec.source}: robust tuning varies the model's plant_gain and plant_time_scale only, "
+                       f"not {', '.join(others)}")
+    if spec.device_kind != "model":
+        raise BadInput(f"{spec.source}: robust tuning needs a model population (device = \"model:...\"), not {spec.device!r}")
+    values = case_values(spec)
+    n = len(next(iter(values.values()))) if values else spec.samples
+    out = []
+    for i in range(n):
+        g = next((float(values[v.name][i]) for v in spec.vary if v.param == "plant_gain"), 1.0)
+        k = next((float(values[v.name][i]) for v in spec.vary if v.param == "plant_time_scale"), 1.0)
+        out.append(plant_of(tf, g, k))
+    return out
+
+
 def device_for(ctx: Context, values: dict, seed: int):
     """The device of one case, as open_device builds it from a rig file whose
     section carries the case's values."""
@@ -98,12 +137,12 @@ def device_for(ctx: Context, values: dict, seed: int):
         return SimDevice(params, seed, rig=ctx.rig, realtime=False, **options)
     from pservo.devices.model import ModelDevice, model_options
 
-    gain = device_values.pop("plant_gain", None)
+    gain = device_values.pop("plant_gain", 1.0)
+    scale = device_values.pop("plant_time_scale", 1.0)
     options = model_options({**ctx.model_section, **device_values}, "case")
-    tf = ctx.model.tf if gain is None else ctx.model.tf * float(gain)
-    model_spec = spec.device[len("model:"):].strip()
-    return ModelDevice(tf, seed, rig=ctx.rig, realtime=False,
-                       model_spec=model_spec if gain is None else f"{gain!r}*({model_spec})", **options)
+    tf = plant_of(ctx.model.tf, gain, scale)
+    model_spec = spec.device[len("model:"):].strip() if (gain, scale) == (1.0, 1.0) else str(tf)
+    return ModelDevice(tf, seed, rig=ctx.rig, realtime=False, model_spec=model_spec, **options)
 
 
 def controller_params_for(ctx: Context, c: int, values: dict):
@@ -129,8 +168,77 @@ def _scratch() -> Path:
     return Path(_SCRATCH)
 
 
+def _loop_for(ctx: Context, values: dict):
+    """The tuner's loop (pservo.analysis.loopsim.Loop) of a case's model (engine loopsim)."""
+    from pservo.analysis.loopsim import Loop
+
+    gain = next((float(values[v.name]) for v in ctx.spec.vary if v.param == "plant_gain"), 1.0)
+    scale = next((float(values[v.name]) for v in ctx.spec.vary if v.param == "plant_time_scale"), 1.0)
+    section = {**ctx.model_section, **{v.param: float(values[v.name]) for v in ctx.spec.vary
+                                       if v.target == "device" and v.param not in ("plant_gain", "plant_time_scale")}}
+    quantum = float(section.get("quantisation_m") or 0.0)
+    key = (gain, scale, quantum)
+    if ctx.loops is None:
+        ctx.loops = {}
+    loop = ctx.loops.get(key)
+    if loop is None:
+        valve = ctx.rig.valve
+        loop = Loop(plant_of(ctx.model.tf, gain, scale), ctx.ts, valve.min_v - valve.centre_v, valve.max_v - valve.centre_v, quantum)
+        if len(ctx.loops) > 64:
+            ctx.loops.clear()
+        ctx.loops[key] = loop
+    return loop, float(section.get("initial_position_m", 0.3))
+
+
+def _loopsim_row(ctx: Context, values: dict, c: int, ref: str) -> dict:
+    """engine loopsim: the loop from rest at the reference's start, metrics over the test."""
+    from pservo.analysis.metrics import error_metrics
+
+    if ctx.references is None:
+        from pservo.analysis.tune import track_references
+
+        ctx.references = track_references(ctx.ts, ctx.spec.protocol, ctx.spec.references)
+        from pservo.protocols.files import load_protocol
+        from pservo.protocols.plans import track_plan
+
+        proto = load_protocol(ctx.spec.protocol, "track")
+        ctx.starts = {r: track_plan(proto, r, ts=ctx.spec.ts).start_m for r in ctx.spec.references}
+    loop, _ = _loop_for(ctx, values)
+    params = controller_params_for(ctx, c, values)
+    r = ctx.references[ref]
+    res = loop.simulate(params, r)
+    t = ctx.ts * np.arange(len(r))
+    out = error_metrics(t, r, res.y)
+    lo, hi = max(loop.u_min, params.u_min), min(loop.u_max, params.u_max)
+    out["saturated_fraction"] = float(np.mean((res.u <= lo) | (res.u >= hi)))
+    out["duration"] = len(r) * ctx.ts
+    lim = ctx.rig.limits
+    e = np.abs(r - res.y)
+    position = ctx.starts[ref] + res.y
+    out["status"], out["reason"] = "complete", ""
+    if not np.all(np.isfinite(res.y)):
+        out["status"], out["reason"] = "failed", "diverging loop: the position is not finite"
+    elif np.max(e) > lim.max_error_m:
+        out["status"] = "failed"
+        out["reason"] = f"diverging loop: |reference - position| = {np.max(e):.4f} m > max_error_m = {lim.max_error_m:g} m"
+    elif position.min() < lim.position_min_m or position.max() > lim.position_max_m:
+        out["status"] = "failed"
+        out["reason"] = (f"soft limit: the position leaves [{lim.position_min_m:g}, {lim.position_max_m:g}] m "
+                         f"(reaches {position.min():.4f}..{position.max():.4f} m)")
+    return out
+
+
 def simulate_row(ctx: Context, values: dict, c: int, ref: str, seed: int) -> dict:
     """One closed-loop simulation: metrics, status and reason (see the module doc)."""
+    if ctx.spec.engine == "loopsim":
+        t0 = time.perf_counter()
+        try:
+            out = _loopsim_row(ctx, values, c, ref)
+        except PservoError as exc:
+            out = {k: math.nan for k in METRICS}
+            out["status"], out["reason"] = "error", str(exc)
+        out["seconds"] = time.perf_counter() - t0
+        return out
     from pservo.controllers import controller_from_params
     from pservo.runner import run_track
 

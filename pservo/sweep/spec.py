@@ -17,14 +17,17 @@ Keys: ``device`` (``sim`` or ``model:SPEC``), ``rig`` (rig file, relative to
 the sweep file; default the shipped one of the device), ``controllers``
 (shipped names, controller files relative to the sweep file, or expressions),
 ``references`` (names of the track protocol's tables; default all four),
-``protocol`` (a track protocol name or file), ``ts`` (s), ``samples`` (draws
+``protocol`` (a track protocol name or file), ``ts`` (s), ``engine``
+(``track``, the default: every row is a ``pservo track`` run; ``loopsim``:
+the tuner's compiled loop, model devices only, from rest on the reference
+without the approach, about 100 times faster), ``samples`` (draws
 per grid point, default 1), ``seed`` (default 0), ``[sim]`` / ``[model]``
 (fixed overrides of the rig file's section) and ``[vary.NAME]``.
 
 A name in ``[vary]`` is a parameter of the device (any ``[sim]`` parameter
 of the simulated rig, or ``initial_position_m``, ``cold_state``; for a model
-device ``noise_m``, ``quantisation_m``, ``initial_position_m`` and
-``plant_gain``, a factor on the model) or a controller parameter (``kp``,
+device ``noise_m``, ``quantisation_m``, ``initial_position_m``, ``plant_gain``, a
+factor on the model, and ``plant_time_scale`` k: the model H(k s)) or a controller parameter (``kp``,
 ``ki``, ``kd``, ``lam`` or ``lambda``, ``mu``), for every controller, or for
 one: ``"pid-study.kp"``. Each has ``dist``:
 
@@ -51,10 +54,12 @@ DISTRIBUTIONS = ("grid", "normal", "uniform", "lognormal")
 CONTROLLER_PARAMS = ("kp", "ki", "kd", "lam", "mu")
 #: accepted spellings of controller parameters
 CONTROLLER_ALIASES = {"lambda": "lam"}
-MODEL_PARAMS = ("noise_m", "quantisation_m", "initial_position_m", "plant_gain")
+MODEL_PARAMS = ("noise_m", "quantisation_m", "initial_position_m", "plant_gain", "plant_time_scale")
 SIM_OPTIONS = ("initial_position_m", "cold_state")
 TOP_KEYS = {"device", "rig", "controllers", "references", "protocol", "ts", "samples", "seed", "sim", "model",
-            "vary", "description"}
+            "vary", "description", "engine"}
+#: track: each row is a `pservo track` run (exact); loopsim: the tuner's compiled loop (model devices, fast)
+ENGINES = ("track", "loopsim")
 MAX_ROWS = 10_000_000
 
 
@@ -100,6 +105,7 @@ class SweepSpec:
     model: dict = field(default_factory=dict)
     vary: tuple = ()  #: Variation, in file order
     source: str = ""  #: the file read
+    engine: str = "track"
 
     @property
     def device_kind(self) -> str:
@@ -112,7 +118,7 @@ class SweepSpec:
             "controller_names": list(self.controller_names), "references": list(self.references),
             "protocol": self.protocol, "ts": self.ts, "samples": self.samples, "seed": self.seed,
             "sim": dict(self.sim), "model": dict(self.model), "vary": [v.to_dict() for v in self.vary],
-            "source": self.source,
+            "source": self.source, "engine": self.engine,
         }
 
     def fingerprint(self) -> str:
@@ -298,7 +304,16 @@ def parse_spec(data: dict, source: Path, resolved: bool = False) -> SweepSpec:
     for v in variations:  # kp and "pid.kp" together would set one parameter twice
         if v.target == "controller" and v.controller is not None and (None, v.param) in targets:
             raise BadInput(f"{where}: [vary.{v.name}] and [vary.{v.param}] both set {v.param}")
-    spec = SweepSpec(device=device, rig=rig, controllers=controllers, controller_names=names,
+    engine = data.get("engine", "track")
+    if engine not in ENGINES:
+        raise BadInput(f"{where}: engine must be one of {', '.join(ENGINES)}, not {engine!r}")
+    if engine == "loopsim":
+        if device == "sim":
+            raise BadInput(f"{where}: engine = \"loopsim\" simulates model devices only (the sim rig runs by \"track\")")
+        noisy = [v.name for v in variations if v.param == "noise_m"] + (["noise_m"] if fixed["model"].get("noise_m") else [])
+        if noisy:
+            raise BadInput(f"{where}: engine = \"loopsim\" has no sensor noise ({noisy[0]}): use engine = \"track\"")
+    spec = SweepSpec(device=device, engine=engine, rig=rig, controllers=controllers, controller_names=names,
                      references=tuple(refs), protocol=protocol, ts=ts, samples=samples, seed=seed,
                      sim=fixed["sim"], model=fixed["model"], vary=tuple(variations), source=str(source))
     from pservo.sweep.cases import case_count
