@@ -66,6 +66,12 @@ def cluster():
         c.close()
 
 
+def test_help_does_not_import_dask():
+    code = "import sys; import pservo.cli.app; print(sorted(m for m in sys.modules if m.split('.')[0] in ('dask', 'distributed')))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "[]", out.stdout + out.stderr
+
+
 # spec and cases ------------------------------------------------------------
 def test_smallest_sweep_file_parses_as_the_issue_writes_it(tmp_path):
     spec = load_spec(_write(tmp_path / "s.toml", """\
@@ -172,6 +178,8 @@ def _track_metrics(tmp_path: Path, res: SweepResults, row: int) -> dict:
     return record.metrics
 
 
+@pytest.mark.slow
+@pytest.mark.subprocess  # a LocalCluster: worker processes
 def test_local_cluster_rows_equal_pservo_track_bit_for_bit(tmp_path, cluster):
     spec_path = _write(tmp_path / "s.toml", SIM_SWEEP)
     out = tmp_path / "out.h5"
@@ -195,6 +203,8 @@ def test_local_cluster_rows_equal_pservo_track_bit_for_bit(tmp_path, cluster):
     assert sorted({d["kp"] for d in recs}) == [5.0, 8.0]
 
 
+@pytest.mark.slow
+@pytest.mark.subprocess  # a LocalCluster: worker processes
 def test_failed_cases_are_rows_with_their_reason(tmp_path, cluster):
     from pservo.sweep.engine import run_sweep
 
@@ -226,6 +236,8 @@ values = [6.786, 4000.0]
     assert summary.failed >= 2
 
 
+@pytest.mark.slow
+@pytest.mark.subprocess  # a LocalCluster: worker processes
 def test_resume_runs_only_the_pending_rows_and_gives_the_same_file(tmp_path, cluster):
     from pservo.sweep.engine import run_sweep
 
@@ -279,6 +291,8 @@ def _stop(p: subprocess.Popen) -> None:
             p.wait(30)
 
 
+@pytest.mark.slow
+@pytest.mark.subprocess  # a LocalCluster: worker processes
 def test_separate_scheduler_and_worker_processes_give_the_same_results(tmp_path, cluster):
     if shutil.which("dask", path=str(Path(sys.executable).parent)) is None:
         pytest.skip("no dask command line in this environment")
@@ -372,3 +386,61 @@ def test_report_statistics_and_win_share_on_known_values(tmp_path):
     r = _invoke("report", tmp_path / "syn.h5", "--format", "csv")
     assert r.exit_code == 0 and r.stdout.splitlines()[0].startswith("case,seed,controller,ref,ise")
     assert len(r.stdout.splitlines()) == 21
+
+
+@pytest.mark.slow
+def test_a_sweep_killed_with_sigkill_keeps_its_rows_and_resumes(tmp_path):
+    # the sweep and its local cluster in their own process group, killed together mid-way
+    spec_path = _write(tmp_path / "s.toml", """\
+device = "model:H"
+controllers = ["pid-study"]
+references = ["step"]
+[vary.kp]
+dist = "grid"
+values = [4.0, 4.5, 5.0, 5.5, 6.0, 6.5, 7.0, 7.5, 8.0, 8.5, 9.0, 9.5, 10.0, 10.5, 11.0, 11.5, 12.0, 12.5,
+          13.0, 13.5, 14.0, 14.5, 15.0, 15.5, 16.0, 16.5, 17.0, 17.5, 18.0, 18.5]
+""")
+    out = tmp_path / "out.h5"
+    proc = subprocess.Popen([sys.executable, "-m", "pservo", "-q", "sweep", str(spec_path), "-o", str(out),
+                             "--workers", "1", "--chunk-seconds", "0.01"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    done = 0
+    try:
+        deadline = time.monotonic() + 300
+        while time.monotonic() < deadline and proc.poll() is None:
+            try:
+                with h5py.File(out, "r", locking=False) as h5:
+                    status = h5["rows/status"].asstr()[...]
+                done = int(np.sum(status != "pending"))
+            except (OSError, KeyError, ValueError):
+                done = 0
+            if done >= 2:
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None, f"the sweep ended before it could be killed: {proc.stderr.read()!r}"
+        assert done >= 2, "no rows finished in 300 s"
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(60)
+        proc.stderr.close()
+    killed = SweepResults(out)  # readable after kill -9, marked as interrupted
+    assert killed.interrupted
+    kept = int(np.sum(killed.row_status == "complete"))
+    assert 2 <= kept < 30
+    r = _invoke("sweep", spec_path, "-o", out, "--resume", "--workers", "1")
+    assert r.exit_code == 0, r.output
+    resumed = SweepResults(out)
+    assert resumed.status == "complete" and "pending" not in set(resumed.row_status)
+    assert np.sum(resumed.row_status == "complete") >= 20  # the highest gains may leave the limits: failed rows
+    done_before = killed.row_status == "complete"
+    assert np.array_equal(resumed.metrics["ise"][done_before], killed.metrics["ise"][done_before])
+    # each row as a fresh sweep of that case alone computes it
+    from pservo.sweep.engine import run_sweep
+
+    single = load_spec(_write(tmp_path / "one.toml", spec_path.read_text().split("[vary.kp]")[0]
+                              + "[vary.kp]\ndist = \"grid\"\nvalues = [10.0]\n"))
+    run_sweep(single, tmp_path / "one.h5", workers=1)
+    assert SweepResults(tmp_path / "one.h5").metrics["ise"][0] == resumed.metrics["ise"][12]

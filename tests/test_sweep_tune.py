@@ -113,6 +113,8 @@ def test_cli_tune_robust_prints_nominal_and_robust_and_the_spread(tmp_path):
     assert "IAE over a population" in out.read_text()
 
 
+@pytest.mark.slow
+@pytest.mark.subprocess  # a LocalCluster: worker processes
 def test_loopsim_engine_row_equals_pservo_track_on_the_sine(tmp_path, cluster):
     # two implementations of the loop: the runner with the model device, the tuner's compiled loop
     from pservo.store.runfile import open_run
@@ -134,6 +136,8 @@ def test_loopsim_engine_row_equals_pservo_track_on_the_sine(tmp_path, cluster):
     assert res.metrics["iae"][0] == pytest.approx(m["iae"], rel=1e-9)
 
 
+@pytest.mark.slow
+@pytest.mark.subprocess  # a LocalCluster: worker processes
 def test_lambda_mu_map_as_a_sweep_equals_the_in_process_map(tmp_path, cluster):
     from pservo.analysis.tune import ise_map
     from pservo.sweep.maps import map_sweep
