@@ -99,10 +99,22 @@ def run_sweep(spec, out_path, *, scheduler: str | None = None, workers: int | No
     prepare(spec)  # bad controllers, rig or model: one line, nothing written
     values = case_values(spec)
     seeds = case_seeds(spec)
+    from pathlib import Path
+
+    if not resume and Path(out_path).exists():
+        raise BadInput(f"{out_path} exists: give another -o, or --resume to finish it")
     if resume:
-        writer = ResultsWriter.reopen(out_path, spec)
-    else:
-        writer = ResultsWriter.create(out_path, spec, values, seeds)
+        ResultsWriter.reopen(out_path, spec, mark=False).h5.close()  # checked before a cluster starts
+    own = client is None
+    cluster = None
+    if own:  # before the file: an unreachable scheduler leaves nothing behind
+        client, cluster = open_client(scheduler, workers)
+    try:
+        writer = ResultsWriter.reopen(out_path, spec) if resume else ResultsWriter.create(out_path, spec, values, seeds)
+    except BaseException:
+        if own:
+            _close(client, cluster)
+        raise
     pending = writer.pending()
     total = int(writer.rows["status"].shape[0])
     done0 = total - len(pending)
@@ -116,15 +128,11 @@ def run_sweep(spec, out_path, *, scheduler: str | None = None, workers: int | No
                 spec.references[r % nr], int(seeds[case])]
 
     t0 = time.perf_counter()
-    own = client is None
-    cluster = None
     ran = failed = 0
     compute = 0.0
     status, reason = "aborted", "interrupted"
     n_workers = 0
     try:
-        if own:
-            client, cluster = open_client(scheduler, workers)
         from distributed import as_completed
 
         if scheduler is not None or not own:

@@ -98,7 +98,7 @@ class ResultsWriter:
         return cls(h5, path)
 
     @classmethod
-    def reopen(cls, path: Path, spec) -> "ResultsWriter":
+    def reopen(cls, path: Path, spec, mark: bool = True) -> "ResultsWriter":
         path = Path(path)
         if not path.is_file():
             raise BadInput(f"--resume: no results file {path}")
@@ -112,7 +112,8 @@ class ResultsWriter:
         if h5.attrs.get("fingerprint") != spec.fingerprint():
             h5.close()
             raise BadInput(f"--resume: {path} holds another sweep (its spec differs from this file's)")
-        h5.attrs["status"], h5.attrs["reason"], h5.attrs["finished"] = "running", "", ""
+        if mark:
+            h5.attrs["status"], h5.attrs["reason"], h5.attrs["finished"] = "running", "", ""
         return cls(h5, path)
 
     def pending(self) -> np.ndarray:
