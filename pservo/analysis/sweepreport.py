@@ -39,8 +39,8 @@ def _g(x, digits=4) -> str:
 
 
 def _params_text(res, case: int) -> str:
-    parts = [f"{name}={res.case_values[name][case]:.6g}" for name in res.varied]
-    return f"case {case} (seed {int(res.case_seed[case])}" + (", " + ", ".join(parts) if parts else "") + ")"
+    parts = [f"{name}={res.case_values[name][case]:.4g}" for name in res.varied]
+    return f"#{case}" + (": " + " ".join(parts) if parts else "")
 
 
 def ise_stats(res, controller: int, ref: int) -> dict:
@@ -96,7 +96,7 @@ def tables(res) -> list[Table]:
     out = []
     for c, name in enumerate(res.controllers):
         t = Table(f"{name}: ISE (m^2 s) over {res.n_cases} cases of {Path(res.path).name}{state}",
-                  ["reference", "complete", "failed", "median", "p90", "p99", "worst", "worst case"], [])
+                  ["ref", "ok", "failed", "median", "p90", "p99", "worst", "worst case"], [])
         for k, ref in enumerate(res.references):
             s = ise_stats(res, c, k)
             t.rows.append([ref, str(s["complete"]), str(s["failed"]) + (f" (+{s['pending']} pending)" if s["pending"] else ""),
@@ -144,7 +144,8 @@ def to_csv(results: list) -> str:
 def figures(res, folder) -> list[Path]:
     """ISE distributions side by side (one panel per reference, a box per
     controller, log scale) and the sensitivity plot (ISE against each varied
-    parameter, a panel per reference and parameter). Returns the paths."""
+    parameter, a panel per reference and parameter; failed runs as crosses
+    at the top). Returns the paths."""
     from pservo.analysis.figures import _plt, _save
 
     plt = _plt()
@@ -183,12 +184,15 @@ def figures(res, folder) -> list[Path]:
                     x = res.case_values[name][res.case[sel]]
                     y = res.metrics["ise"][sel]
                     ax.plot(x, y, ".", ms=3, alpha=0.6, label=cname)
+                if np.any(res.metrics["ise"][res.ref == k] > 0):
+                    ax.set_yscale("log")
+                top = ax.get_ylim()[1]
+                for c, cname in enumerate(res.controllers):  # failed runs: a cross at the top of the panel
                     bad = (res.controller == c) & (res.ref == k) & (res.row_status != "complete") & \
                           (res.row_status != "pending")
                     if bad.any():
-                        ax.plot(res.case_values[name][res.case[bad]], np.full(bad.sum(), np.nan), "x")
-                if np.any(res.metrics["ise"][res.ref == k] > 0):
-                    ax.set_yscale("log")
+                        ax.plot(res.case_values[name][res.case[bad]], np.full(int(bad.sum()), top), "x", ms=4,
+                                label=f"{cname} failed", clip_on=False)
                 if k == nr - 1:
                     ax.set_xlabel(name)
                 if j == 0:
