@@ -127,7 +127,7 @@ def main() -> None:
         table.add_column(col, justify="right")
     for n in (1, 2):
         before = load()
-        with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+        with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
                           silence_logs=logging.ERROR) as cluster, \
                 Client(cluster) as client:
             # warm the workers (numba caches, imports) on a one-case sweep first
@@ -156,7 +156,7 @@ def main() -> None:
     from pservo.analysis.loopsim import Gains
     from pservo.sweep.maps import map_sweep
 
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
                       silence_logs=logging.ERROR) as cluster:
         g = Gains(7.609, 29.365, 0.799, 0.011, 1.134)
         map_sweep("H", g, TS, -5.0, 5.0, 5, tmp / "warm.png", workers=None, scheduler=cluster.scheduler_address)

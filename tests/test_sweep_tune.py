@@ -25,7 +25,7 @@ H = parse("2.325/(s*(0.000725*s^2+0.02704*s+1))")
 def cluster():
     from distributed import LocalCluster
 
-    c = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None)
+    c = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0")
     try:
         yield c
     finally:

@@ -74,7 +74,8 @@ def open_client(scheduler: str | None, workers: int | None):
             raise BadInput(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
         return client, None
     n = workers if workers is not None else _cores()
-    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+    # ":0": the scheduler's HTTP routes on a free port (None still binds 8787 for them)
+    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
                            silence_logs=logging.ERROR)
     return Client(cluster), cluster
 
