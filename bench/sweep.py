@@ -123,7 +123,7 @@ def main() -> None:
     rows = {}
     table = Table(title=f"Monte Carlo fraction: {args.cases} rig cases x PID, FOPID x 4 references "
                         f"({args.cases * 8} runs)")
-    for col in ("workers", "wall (s)", "cases/s", "runs/s", "s per run in a worker", "failed", "load before"):
+    for col in ("workers", "wall (s)", "cases/s", "runs/s", "wall s per run", "CPU s per run", "failed", "load before"):
         table.add_column(col, justify="right")
     for n in (1, 2):
         before = load()
@@ -136,19 +136,22 @@ def main() -> None:
             wall, summary, res = sweep_rate(client, spec, tmp / f"mc{n}.h5")
         rows[n] = (wall, summary)
         table.add_row(str(n), f"{wall:.1f}", f"{args.cases / wall:.3f}", f"{summary.ran / wall:.2f}",
-                      f"{summary.cost_per_row:.3f}", str(summary.failed), before)
+                      f"{summary.cost_per_row:.3f}", f"{summary.cpu_per_row:.3f}", str(summary.failed), before)
     console.print(table)
     ratio = rows[1][0] / rows[2][0]
     per_case = rows[2][0] / args.cases
     cost_case = rows[2][1].cost_per_row * 8
+    cpu_case = statistics.mean([rows[1][1].cpu_per_row, rows[2][1].cpu_per_row]) * 8
     total = 10_000
     t = Table(title=f"10,000 rig cases (80,000 runs), extrapolated from the fraction (load now {load()})")
     t.add_column("")
     t.add_column("value", justify="right")
     t.add_row("scaling 2 workers / 1 worker", f"{ratio:.2f}x (goal 1.7x; other users load the 2 cores)")
     t.add_row("wall time on 2 local workers", f"{total * per_case / 60:.1f} min (goal 10 min)")
-    t.add_row("compute per case (8 runs) in a worker", f"{cost_case:.2f} s")
-    t.add_row("64 workers (by the compute per case)", f"{total * cost_case / 64 / 60:.1f} min")
+    t.add_row("wall time per case (8 runs) in a worker, under this load", f"{cost_case:.2f} s")
+    t.add_row("CPU time per case (8 runs)", f"{cpu_case:.2f} s")
+    t.add_row("2 unloaded cores (by the CPU time)", f"{total * cpu_case / 2 / 60:.1f} min")
+    t.add_row("64 workers (by the CPU time per case)", f"{total * cpu_case / 64 / 60:.1f} min")
     t.caption = "measured on a fraction and extrapolated linearly (the cases are independent); see docs/sweep.md"
     console.print(t)
 

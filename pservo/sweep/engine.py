@@ -49,7 +49,8 @@ class SweepSummary:
     failed: int
     seconds: float
     workers: int
-    cost_per_row: float  #: mean compute seconds of one row (in a worker)
+    cost_per_row: float  #: mean wall seconds of one row in its worker
+    cpu_per_row: float = math.nan  #: mean CPU seconds of one row (the cost whatever the load)
 
 
 def _cores() -> int:
@@ -130,7 +131,7 @@ def run_sweep(spec, out_path, *, scheduler: str | None = None, workers: int | No
 
     t0 = time.perf_counter()
     ran = failed = 0
-    compute = 0.0
+    compute = cpu = 0.0
     status, reason = "aborted", "interrupted"
     n_workers = 0
     try:
@@ -159,6 +160,7 @@ def run_sweep(spec, out_path, *, scheduler: str | None = None, workers: int | No
             for _, d in results:
                 ran += 1
                 compute += d.get("seconds", 0.0)
+                cpu += d.get("cpu_seconds", 0.0)
                 failed += d["status"] != "complete"
             per_row = compute / max(ran, 1)
             size = max(1, min(MAX_CHUNK, int(round(chunk_seconds / per_row)) if per_row > 0 else 1))
@@ -181,7 +183,7 @@ def run_sweep(spec, out_path, *, scheduler: str | None = None, workers: int | No
         if own and client is not None:
             _close(client, cluster)
     return SweepSummary(writer.path, status, total, ran, failed, time.perf_counter() - t0, n_workers,
-                        compute / max(ran, 1))
+                        compute / max(ran, 1), cpu / max(ran, 1))
 
 
 def _task(spec_dict, rows):

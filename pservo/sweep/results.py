@@ -12,7 +12,8 @@
   n_controllers + controller) * n_references + reference): ``case``,
   ``controller``, ``ref`` (indices into the root lists), ``ise`` (m^2 s),
   ``iae`` (m s), ``itae`` (m s^2), ``max_abs_error`` (m), ``saturated_fraction``
-  (-), ``duration`` (s), ``seconds`` (compute time), ``status`` (pending,
+  (-), ``duration`` (s), ``seconds`` (wall time of the row in its worker),
+  ``cpu_seconds`` (its CPU time: the cost whatever the load), ``status`` (pending,
   complete, failed, error) and ``reason``.
 
 All rows exist from the start as ``pending``; each finished chunk is written
@@ -33,9 +34,9 @@ from pservo import __version__
 from pservo.errors import BadInput
 
 SCHEMA = "pservo-sweep/1"
-FLOATS = ("ise", "iae", "itae", "max_abs_error", "saturated_fraction", "duration", "seconds")
+FLOATS = ("ise", "iae", "itae", "max_abs_error", "saturated_fraction", "duration", "seconds", "cpu_seconds")
 UNITS = {"ise": "m^2 s", "iae": "m s", "itae": "m s^2", "max_abs_error": "m", "saturated_fraction": "1",
-         "duration": "s", "seconds": "s"}
+         "duration": "s", "seconds": "s", "cpu_seconds": "s"}
 _TEXT = h5py.string_dtype("utf-8")
 
 

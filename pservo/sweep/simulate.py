@@ -230,6 +230,7 @@ def _loopsim_row(ctx: Context, values: dict, c: int, ref: str) -> dict:
 
 def simulate_row(ctx: Context, values: dict, c: int, ref: str, seed: int) -> dict:
     """One closed-loop simulation: metrics, status and reason (see the module doc)."""
+    c0 = time.process_time()
     if ctx.spec.engine == "loopsim":
         t0 = time.perf_counter()
         try:
@@ -238,6 +239,7 @@ def simulate_row(ctx: Context, values: dict, c: int, ref: str, seed: int) -> dic
             out = {k: math.nan for k in METRICS}
             out["status"], out["reason"] = "error", str(exc)
         out["seconds"] = time.perf_counter() - t0
+        out["cpu_seconds"] = time.process_time() - c0
         return out
     from pservo.controllers import controller_from_params
     from pservo.runner import run_track
@@ -269,6 +271,7 @@ def simulate_row(ctx: Context, values: dict, c: int, ref: str, seed: int) -> dic
             else:
                 shutil.rmtree(f, ignore_errors=True)
     out["seconds"] = time.perf_counter() - t0
+    out["cpu_seconds"] = time.process_time() - c0
     return out
 
 
