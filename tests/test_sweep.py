@@ -8,7 +8,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
 import signal
 import socket
 import subprocess
@@ -18,6 +17,7 @@ from pathlib import Path
 
 import h5py
 import numpy as np
+import distributed
 import pytest
 from click.testing import CliRunner
 
@@ -28,7 +28,6 @@ from pservo.sweep import load_spec
 from pservo.sweep.cases import case_count, case_seeds, case_values
 from pservo.sweep.results import SweepResults
 
-distributed = pytest.importorskip("distributed")
 
 SIM_SWEEP = """\
 device = "sim"
@@ -275,9 +274,10 @@ def _free_port() -> int:
 
 
 def _dask(*args) -> subprocess.Popen:
+    """The `dask` command line of this environment (installed with distributed)."""
     exe = Path(sys.executable).with_name("dask")
-    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "distributed.cli.dask_scheduler"]
-    return subprocess.Popen([*cmd, *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    assert exe.exists(), f"no {exe}: is distributed installed (make install)?"
+    return subprocess.Popen([str(exe), *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
 
 
@@ -294,8 +294,6 @@ def _stop(p: subprocess.Popen) -> None:
 @pytest.mark.slow
 @pytest.mark.subprocess  # a LocalCluster: worker processes
 def test_separate_scheduler_and_worker_processes_give_the_same_results(tmp_path, cluster):
-    if shutil.which("dask", path=str(Path(sys.executable).parent)) is None:
-        pytest.skip("no dask command line in this environment")
     spec_path = _write(tmp_path / "s.toml", SIM_SWEEP)
     from pservo.sweep.engine import run_sweep
 

@@ -7,6 +7,7 @@ import math
 from pathlib import Path
 
 import numpy as np
+import distributed
 import pytest
 from click.testing import CliRunner
 
@@ -15,7 +16,6 @@ from pservo.analysis.tune import criterion_value, track_references, tune
 from pservo.cli.main import cli
 from pservo.fractional import parse
 
-distributed = pytest.importorskip("distributed")
 
 TS = 1e-3
 H = parse("2.325/(s*(0.000725*s^2+0.02704*s+1))")
