@@ -7,8 +7,11 @@ Grammar (recursive descent; ``^`` binds tighter than unary minus, as in MATLAB):
     unary    := ("+" | "-") unary | power
     power    := atom ("^" exponent)?
     exponent := ["+" | "-"] number | "(" ["+" | "-"] number ")"
-    atom     := number | "s" | "(" expr ")"
+    atom     := number | "s" | "(" expr ")" | "exp" "(" expr ")"
     number   := digits ["." digits] [("e" | "E") ["+" | "-"] digits]  (or ".5")
+
+``exp(-T*s)`` is a dead time of T seconds (its argument must be k*s, a real
+multiple of s: ``exp(-0.05*s)``, ``exp(-s/20)``); it is the only function.
 
 A real exponent is allowed on a single term (``s^1.717``, ``(2*s)^0.5``); any
 other sub-expression takes integer exponents only. Errors are
@@ -83,8 +86,13 @@ class _Parser:
         while self._peek() in ("+", "-"):
             op = self.text[self.pos]
             self.pos += 1
+            at = self.pos
             rhs = self._term()
-            value = value + rhs if op == "+" else value - rhs
+            try:
+                value = value + rhs if op == "+" else value - rhs
+            except ValueError as exc:  # terms with different dead times
+                self.pos = at
+                raise self._error(str(exc)) from None
         return value
 
     def _term(self) -> FOTF:
@@ -148,6 +156,8 @@ class _Parser:
     def _atom(self) -> FOTF:
         char = self._peek()
         name = _NAME.match(self.text, self.pos)
+        if name and name.group(0) == "exp":
+            return self._exp()
         if name and name.group(0) != "s":
             raise self._error(f"unknown name {name.group(0)!r} (the only variable is s)")
         if char == "s":
@@ -165,6 +175,29 @@ class _Parser:
         if char and (char.isdigit() or char == "."):
             return FOTF.constant(self._number())
         raise self._error("expected a number, s or '('")
+
+
+    def _dead_time_arg(self, at: int, value: FOTF) -> float:
+        if not value.num:
+            return 0.0
+        if value.has_delay or not value.is_monomial or value.monomial()[1] != 1.0:
+            self.pos = at
+            raise self._error(f"exp() takes -T*s, a dead time of T seconds, not {value}")
+        return -value.monomial()[0]
+
+    def _exp(self) -> FOTF:
+        self.pos += 3
+        if self._peek() != "(":
+            raise self._error("expected '(' after exp")
+        if self.depth >= MAX_DEPTH:
+            raise self._error(f"parentheses nested deeper than {MAX_DEPTH}")
+        self.pos += 1
+        self.depth += 1
+        at = self.pos
+        value = self._expr()
+        self._expect(")")
+        self.depth -= 1
+        return FOTF.dead_time(self._dead_time_arg(at, value))
 
 
 def parse(text: str) -> FOTF:

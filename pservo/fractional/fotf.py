@@ -9,6 +9,17 @@ below 5e-4 or the last exponent).
 
 s^a is evaluated on the principal branch, so for s = jw, w > 0,
 (jw)^a = w^a exp(j a pi / 2) exactly: this is the exact frequency response.
+
+Dead time: an FOTF may carry a pure delay ``delay`` = T (s), the factor
+exp(-T s) (MATLAB's and FOMCON's ``ioDelay``).  Products add delays, a
+reciprocal negates it, and a sum is defined only for terms of the same delay
+(a sum of different delays is not of this form).  The frequency response
+multiplies by exp(-j w T) exactly (the phase -w T is added as a number, not
+through a Pade approximation).  A unity-feedback loop around a delay has a
+quasi-polynomial characteristic equation D(s) + N(s) exp(-T s) and is not an
+FOTF: :meth:`FOTF.feedback` refuses it (time responses of such loops come from
+the solver, their stability from the Nyquist criterion in
+:mod:`pservo.fractional.margins`).
 """
 
 from __future__ import annotations
@@ -69,13 +80,31 @@ class FOTF:
 
     num: Terms
     den: Terms
+    delay: float = 0.0  #: dead time T (s): the factor exp(-T s)
 
-    def __init__(self, num: Iterable[tuple[float, float]], den: Iterable[tuple[float, float]] = ((1.0, 0.0),)):
+    def __init__(self, num: Iterable[tuple[float, float]], den: Iterable[tuple[float, float]] = ((1.0, 0.0),),
+                 delay: float = 0.0):
         n, d = _normalise(num), _normalise(den)
         if not d:
             raise ZeroDivisionError("transfer function with a zero denominator")
+        delay = float(delay)
+        if not math.isfinite(delay):
+            raise BadInput(f"non-finite dead time {delay}")
         object.__setattr__(self, "num", n)
         object.__setattr__(self, "den", d)
+        object.__setattr__(self, "delay", delay if n else 0.0)
+
+    @property
+    def has_delay(self) -> bool:
+        return self.delay != 0.0
+
+    def without_delay(self) -> "FOTF":
+        """The same rational (fractional) part, exp(-T s) dropped."""
+        return FOTF(self.num, self.den) if self.delay else self
+
+    def with_delay(self, delay: float) -> "FOTF":
+        """The same rational part with dead time ``delay`` (s)."""
+        return FOTF(self.num, self.den, delay)
 
     # construction ---------------------------------------------------------
     @classmethod
@@ -93,6 +122,11 @@ class FOTF:
     def s_power(cls, a: float, k: float = 1.0) -> "FOTF":
         """k s^a."""
         return cls(((k, a),))
+
+    @classmethod
+    def dead_time(cls, delay: float) -> "FOTF":
+        """exp(-delay s)."""
+        return cls(((1.0, 0.0),), delay=delay)
 
     @classmethod
     def parse(cls, text: str) -> "FOTF":
@@ -160,7 +194,7 @@ class FOTF:
         if lowest >= 0:
             return self
         shift = -lowest
-        return FOTF(((c, e + shift) for c, e in self.num), ((c, e + shift) for c, e in self.den))
+        return FOTF(((c, e + shift) for c, e in self.num), ((c, e + shift) for c, e in self.den), self.delay)
 
     # evaluation -----------------------------------------------------------
     def __call__(self, s):
@@ -168,10 +202,13 @@ class FOTF:
         s_arr = np.asarray(s, dtype=complex)
         with np.errstate(divide="ignore", invalid="ignore"):  # at a pole: inf (or nan for 0/0)
             value = _evaluate(self.num, s_arr) / _evaluate(self.den, s_arr)
+            if self.delay:
+                value = value * np.exp(-self.delay * s_arr)
         return value if s_arr.ndim else complex(value)
 
     def freqresp(self, w) -> np.ndarray:
-        """Exact H(jw) for angular frequencies w (rad/s, > 0)."""
+        """Exact H(jw) for angular frequencies w (rad/s, > 0); a dead time T
+        multiplies by exp(-j w T) = cos(w T) - j sin(w T)."""
         w = np.asarray(w, dtype=float)
         return np.asarray(self(1j * w))
 
@@ -181,9 +218,13 @@ class FOTF:
         The phase is unwrapped along w and shifted by a multiple of 360 deg to
         lie within 180 deg of the low-frequency asymptote
         (beta_low - alpha_low) * 90 deg (+180 for a negative gain), so that
-        1/s^3 reads -270 deg, not +90."""
+        1/s^3 reads -270 deg, not +90.
+
+        A dead time adds -w T (rad) to the phase exactly, after the unwrapping of
+        the delay-free part (so that no sampling of w can alias it).
+        """
         w = np.asarray(w, dtype=float)
-        h = self.freqresp(w)
+        h = self.without_delay().freqresp(w)
         mag = 20 * np.log10(np.abs(h))
         phase = np.degrees(np.unwrap(np.angle(h)))
         if self.num and phase.size:
@@ -191,6 +232,8 @@ class FOTF:
             asymptote = (en - ed) * 90.0 + (180.0 if cn / cd < 0 else 0.0)
             first = phase.flat[0]
             phase = phase + 360.0 * np.round((asymptote - first) / 360.0)
+        if self.delay:
+            phase = phase - np.degrees(w * self.delay)
         return mag, phase
 
     # algebra --------------------------------------------------------------
@@ -206,14 +249,21 @@ class FOTF:
         o = self._lift(other)
         if o is NotImplemented:
             return o
+        if not self.num:
+            return o
+        if not o.num:
+            return self
+        if self.delay != o.delay:
+            raise ValueError(f"a sum of terms with different dead times ({self.delay:g} s and {o.delay:g} s) "
+                             "is not a transfer function with one delay")
         if self.den == o.den:
-            return FOTF(_add(self.num, o.num), self.den)
-        return FOTF(_add(_multiply(self.num, o.den), _multiply(o.num, self.den)), _multiply(self.den, o.den))
+            return FOTF(_add(self.num, o.num), self.den, self.delay)
+        return FOTF(_add(_multiply(self.num, o.den), _multiply(o.num, self.den)), _multiply(self.den, o.den), self.delay)
 
     __radd__ = __add__
 
     def __neg__(self):
-        return FOTF(((-c, e) for c, e in self.num), self.den)
+        return FOTF(((-c, e) for c, e in self.num), self.den, self.delay)
 
     def __sub__(self, other):
         o = self._lift(other)
@@ -228,14 +278,14 @@ class FOTF:
         o = self._lift(other)
         if o is NotImplemented:
             return o
-        return FOTF(_multiply(self.num, o.num), _multiply(self.den, o.den))
+        return FOTF(_multiply(self.num, o.num), _multiply(self.den, o.den), self.delay + o.delay)
 
     __rmul__ = __mul__
 
     def reciprocal(self) -> "FOTF":
         if not self.num:
             raise ZeroDivisionError("reciprocal of a zero transfer function")
-        return FOTF(self.den, self.num)
+        return FOTF(self.den, self.num, -self.delay)
 
     def __truediv__(self, other):
         o = self._lift(other)
@@ -247,6 +297,10 @@ class FOTF:
         return self.reciprocal() * other
 
     def __pow__(self, n):
+        if self.delay:
+            if not float(n).is_integer():
+                raise ValueError("a dead time may be raised to an integer power only")
+            return self.without_delay() ** n * FOTF.dead_time(self.delay * n)
         if self.is_monomial and isinstance(n, (int, float)):
             k, a = self.monomial()
             if k < 0 and not float(n).is_integer():
@@ -269,6 +323,11 @@ class FOTF:
             raise TypeError(f"feedback needs an FOTF or a number, not {type(other).__name__}")
         if sign not in (-1, 1):
             raise ValueError(f"feedback sign must be -1 or +1, not {sign!r}")
+        if self.delay or h.delay:
+            raise ValueError(
+                "a feedback loop around a dead time has the characteristic equation D(s) + N(s) exp(-T s), "
+                "not a transfer function of this form"
+            )
         num = _multiply(self.num, h.den)
         loop = _multiply(self.num, h.num)
         den = _add(_multiply(self.den, h.den), tuple((-sign * c, e) for c, e in loop))
@@ -290,6 +349,8 @@ class FOTF:
 
         if not self.is_integer_order:
             raise ValueError(f"{self} has non-integer orders; approximate it first (pservo.fractional.approx)")
+        if self.delay:
+            raise ValueError(f"{self} has a dead time; python-control has no exact delay (use without_delay())")
         h = self.without_negative_powers()
         return control.tf(h._poly(h.num), h._poly(h.den))
 
@@ -297,6 +358,8 @@ class FOTF:
         """Numerator and denominator polynomial coefficients, highest power first (integer orders)."""
         if not self.is_integer_order:
             raise ValueError(f"{self} has non-integer orders")
+        if self.delay:
+            raise ValueError(f"{self} has a dead time: it is not a ratio of polynomials (use without_delay())")
         h = self.without_negative_powers()
         return h._poly(h.num), h._poly(h.den)
 
@@ -317,6 +380,17 @@ class FOTF:
         return text[1:] if text.startswith("+") else text
 
     def __str__(self) -> str:
+        text = self._rational_text()
+        if not self.delay:
+            return text
+        factor = f"exp(-{repr(self.delay)}*s)" if self.delay > 0 else f"exp({repr(-self.delay)}*s)"
+        if self.num == ((1.0, 0.0),) and self.den == ((1.0, 0.0),):
+            return factor
+        if self.den == ((1.0, 0.0),) and len(self.num) > 1:
+            text = f"({text})"
+        return f"{text}*{factor}"
+
+    def _rational_text(self) -> str:
         num = self._terms_text(self.num)
         if self.den == ((1.0, 0.0),):
             return num

@@ -89,6 +89,18 @@ def _operator(terms: Terms, n: int, h: float, method: str) -> np.ndarray:
     return out
 
 
+def _delay_samples(tf: FOTF, dt: float) -> int:
+    """A dead time of the stepper as a whole number of samples (else bad input)."""
+    if not tf.delay:
+        return 0
+    d = tf.delay / dt
+    if tf.delay < 0 or abs(d - round(d)) > 1e-9 * max(1.0, d):
+        raise BadInput(
+            f"{tf}: a time-stepped dead time must be a whole number of samples of {dt:g} s (got {tf.delay:g} s)"
+        )
+    return int(round(d))
+
+
 def _check_dt(dt) -> float:
     try:
         dt = float(dt)
@@ -112,6 +124,7 @@ class FOStepper:
         if method not in METHODS:
             raise BadInput(f"unknown method {method!r} (expected one of: {', '.join(METHODS)})")
         self.tf, self.dt, self.method = tf, _check_dt(dt), method
+        self.delay_samples = _delay_samples(tf, self.dt)
         self._grow(max(16, int(capacity)))
         if self._a[0] == 0.0:
             raise BadInput(f"{tf}: the discretised equation is singular at dt = {self.dt:g}")
@@ -129,9 +142,13 @@ class FOStepper:
         self.n = 0
         self._u = np.zeros(len(self._a))
         self._y = np.zeros(len(self._a))
+        self._pending = [0.0] * self.delay_samples
 
     def step(self, u: float) -> float:
         """Feed u_n, return y_n."""
+        if self.delay_samples:  # exp(-d h s): the input d samples late, exactly
+            self._pending.append(float(u))
+            u = self._pending.pop(0)
         n = self.n
         if n >= len(self._a):
             self._grow(2 * len(self._a))

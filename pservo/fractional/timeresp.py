@@ -271,7 +271,15 @@ def response(tf: FOTF, t, kind: str = "step") -> np.ndarray:
     if kind not in _KINDS:
         raise BadInput(f"unknown input {kind!r} (expected one of: {', '.join(_KINDS)})")
     t = _times(t)
-    y = _Inverter(tf, _KINDS[kind], kind)(np.atleast_1d(t))
+    delay = tf.delay if isinstance(tf, FOTF) else 0.0
+    if delay < 0:
+        raise BadInput(f"{tf} is not causal: its dead time {delay:g} s is negative (a prediction)")
+    tt = np.atleast_1d(t)
+    if delay:  # exp(-T s): the delay-free response shifted by T, exactly (0 before T)
+        tf, tt = tf.without_delay(), tt - delay
+    y = np.zeros(tt.shape)
+    on = tt >= 0
+    y[on] = _Inverter(tf, _KINDS[kind], kind)(tt[on])
     return y if t.ndim else y.reshape(())
 
 
