@@ -305,7 +305,11 @@ class FOTF:
             k, a = self.monomial()
             if k < 0 and not float(n).is_integer():
                 raise ValueError("a real power of a negative gain is not real")
-            return FOTF((((k**n) if k else 0.0, a * n),))
+            try:
+                kn = (k**n) if k else 0.0
+            except OverflowError:
+                raise ValueError(f"({k:g}*s^{a:g})^{n:g} overflows the floating-point range") from None
+            return FOTF(((kn, a * n),))
         if not float(n).is_integer():
             raise ValueError("only a single term k*s^a may be raised to a non-integer power")
         n = int(n)

@@ -71,11 +71,18 @@ def zero_bounds(terms: Terms) -> tuple[float, float]:
     order = np.argsort(alpha)
     a, alpha = np.abs(a[order]), alpha[order]
 
+    if not np.all(np.isfinite(a)) or not np.all(a > 0):
+        raise BadInput("denominator coefficients must be finite")
+    a_max = float(a.max())
+    a = a / a_max  # scale-free: only ratios of coefficients matter
+
     def low_dominates(logr: float) -> bool:
-        return a[0] > np.sum(a[1:] * np.exp(alpha[1:] * logr))
+        with np.errstate(over="ignore"):
+            return a[0] > np.sum(a[1:] * np.exp(alpha[1:] * logr))
 
     def high_dominates(logr: float) -> bool:
-        return a[-1] > np.sum(a[:-1] * np.exp((alpha[:-1] - alpha[-1]) * logr))
+        with np.errstate(over="ignore"):
+            return a[-1] > np.sum(a[:-1] * np.exp((alpha[:-1] - alpha[-1]) * logr))
 
     def boundary(pred, direction: float) -> float:
         """log r where the monotone ``pred`` flips: true on the ``direction`` side."""
@@ -96,6 +103,11 @@ def zero_bounds(terms: Terms) -> tuple[float, float]:
 
     lo = boundary(low_dominates, -1.0)
     hi = boundary(high_dominates, +1.0)
+    if not (-700.0 < lo and hi < 700.0):
+        raise BadInput(
+            f"the poles of a denominator with coefficients {', '.join(f'{c:g}' for c, _ in terms)} lie beyond "
+            f"the floating-point range (|s| near 1e{(hi if hi >= 700.0 else lo) / math.log(10):.0f})"
+        )
     return math.exp(lo), math.exp(hi)
 
 
@@ -211,15 +223,12 @@ def _fo_zeros(terms: Terms) -> np.ndarray:
             seeds.append((uu + 1j * vv).ravel())
         w = _newton_w(a, alpha, np.concatenate(seeds))
         g, _, scale = _g(a, alpha, w)
-        good = (np.abs(g) <= 1e-10 * scale) & (np.abs(w.imag) < phi)
-        found: list[complex] = []
-        for z in w[good]:
-            if all(abs(z - f) > 1e-7 * max(1.0, abs(f)) for f in found):
-                found.append(complex(z))
-        if len(found) >= expected:
+        # a multiple zero is attained only to ~eps^(1/m) (Newton converges linearly there):
+        # accept a looser residual and group the candidates before counting
+        good = (np.abs(g) <= 1e-8 * scale) & (np.abs(w.imag) < phi)
+        found = _grouped_with_multiplicity(a, alpha, [complex(z) for z in w[good]])
+        if len(found) == expected:
             break
-    if len(found) < expected:  # multiple zeros: count each by the argument principle on a small circle
-        found = _with_multiplicity(a, alpha, found)
     if len(found) != expected:
         raise RunFailed(
             f"located {len(found)} of the {expected} poles on the principal sheet "
@@ -228,22 +237,67 @@ def _fo_zeros(terms: Terms) -> np.ndarray:
     return np.exp(np.array(found))
 
 
-def _with_multiplicity(a, alpha, zeros: list[complex]) -> list[complex]:
-    """Each zero (in w = log s) repeated by its multiplicity: the winding number
-    of g on a circle of radius 0.3 x the distance to the nearest other zero
-    (at most 0.01), sampled until every phase step is below 0.5 rad."""
-    out = []
-    for i, z in enumerate(zeros):
-        gaps = [abs(z - o) for j, o in enumerate(zeros) if j != i]
-        rho = min([0.01] + [0.3 * g for g in gaps])
-        n = 64
-        while True:
-            g, _, _ = _g(a, alpha, z + rho * np.exp(2j * math.pi * np.arange(n + 1) / n))
-            steps = np.angle(g[1:] / g[:-1])
-            if np.max(np.abs(steps)) < 0.5 or n >= 2**14:
-                break
-            n *= 4
-        out += [z] * max(1, int(round(np.sum(steps) / (2 * math.pi))))
+def _derivative_w(a, alpha, w: complex, order: int) -> complex:
+    """g^(order)(w) = sum a_k alpha_k^order e^(alpha_k w)."""
+    return complex(np.sum(a * alpha**order * np.exp(alpha * w)))
+
+
+def _winding_circle(a, alpha, z: complex, rho: float) -> int:
+    """Zeros of g inside the circle |w - z| = rho (argument principle, phase steps < 0.5 rad)."""
+    n = 64
+    while True:
+        g, _, _ = _g(a, alpha, z + rho * np.exp(2j * math.pi * np.arange(n + 1) / n))
+        steps = np.angle(g[1:] / g[:-1])
+        if np.max(np.abs(steps)) < 0.5 or n >= 2**14:
+            return int(round(np.sum(steps) / (2 * math.pi)))
+        n *= 4
+
+
+def _grouped_with_multiplicity(a, alpha, candidates: list[complex]) -> list[complex]:
+    """Zeros in w = log s from Newton's candidates, each repeated by its multiplicity.
+
+    Candidates within 1e-4 (relative) of each other form a group; the winding
+    number m of g on a circle around the group (radius: twice the group's
+    spread plus 1e-6, at most 0.3 of the gap to the next group) says how many
+    zeros it holds.  The group is one zero of multiplicity m if Newton on
+    g^(m-1) (of which such a zero is a simple zero) reaches a point where
+    |g| <= 1e-13 sum|a_k e^(alpha_k w)|; otherwise, m distinct candidates
+    (1e-7 apart) are m simple zeros close together (a cluster)."""
+    groups: list[list[complex]] = []
+    for z in candidates:
+        near = [g for g in groups if any(abs(z - x) <= 1e-4 * max(1.0, abs(x)) for x in g)]
+        merged = [z] + [x for g in near for x in g]
+        groups = [g for g in groups if all(g is not h for h in near)] + [merged]
+    out: list[complex] = []
+    centres = [complex(np.mean(g)) for g in groups]
+    for i, group in enumerate(groups):
+        c = centres[i]
+        spread = max(abs(x - c) for x in group)
+        gaps = [abs(c - o) for j, o in enumerate(centres) if j != i]
+        rho = min([0.01] + [0.3 * gap for gap in gaps])
+        rho = min(max(2 * spread + 1e-6 * max(1.0, abs(c)), 1e-9), rho) if rho > 2 * spread else rho
+        m = _winding_circle(a, alpha, c, rho)
+        if m <= 0:
+            continue
+        z = c
+        if m > 1:
+            for _ in range(30):  # a zero of multiplicity m is a simple zero of g^(m-1)
+                step = _derivative_w(a, alpha, z, m - 1) / _derivative_w(a, alpha, z, m)
+                z -= step
+                if abs(step) <= 1e-15 * max(1.0, abs(z)):
+                    break
+            g_z, _, scale_z = _g(a, alpha, np.array([z]))
+            if abs(z - c) <= rho and abs(g_z[0]) <= 1e-13 * scale_z[0]:
+                out += [z] * m  # one multiple zero
+                continue
+        distinct: list[complex] = []
+        for x in group:
+            if all(abs(x - f) > 1e-7 * max(1.0, abs(f)) for f in distinct):
+                distinct.append(x)
+        if len(distinct) == m:
+            out += distinct  # m simple zeros close together
+            continue
+        out += [z if abs(z - c) <= rho else c] * m
     return out
 
 

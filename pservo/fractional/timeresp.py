@@ -59,7 +59,7 @@ import math
 import numpy as np
 from scipy.signal import fftconvolve
 
-from pservo.errors import BadInput
+from pservo.errors import BadInput, RunFailed
 from pservo.fractional.fotf import FOTF, Terms
 from pservo.fractional.stability import denominator_poles
 
@@ -71,7 +71,7 @@ _BLOCK = 8192
 CLEARANCE = 0.02
 _SIGMAS = (1.1, 1.21)
 #: Poles with |p| t_max below this times N are left to the contour.
-DEEP_INSIDE = 0.05
+DEEP_INSIDE = 0.2 / 28
 
 _KINDS = {"impulse": 0, "step": 1, "ramp": 2}
 
@@ -114,54 +114,143 @@ def _scale(terms: Terms, s: complex) -> float:
     return float(sum(abs(c) * abs(s) ** e for c, e in terms)) or 1.0
 
 
-def _principal_parts(num: Terms, den: Terms, k: int, p: np.ndarray, integer: bool) -> tuple[list, list]:
-    """Poles to subtract and the Laurent coefficients (c_1..c_m) of F = N/(s^k D) at each.
+#: Nodes of the circle quadrature of a cluster's Laurent coefficients; the
+#: check uses twice as many.
+RING_NODES = 64
+#: Laurent coefficients computed per cluster (those below rounding are dropped).
+MAX_LAURENT = 24
+#: The error estimate of every value must be below TOLERANCE * max(1, |y|)
+#: (else the response is refused); the methods are changed while it is above
+#: TARGET * max(1, |y|).
+TOLERANCE = 1e-10
+TARGET = 1e-12
+#: Second node count of the contour: the estimate is |y(N) - y(N2)|.
+CHECK_NODES = 32
+#: Contour scales tried, in order, where the estimate is above the tolerance.
+RETRY_SIGMAS = (1.1, 1.21, 0.9, 0.8, 1.35)
+_EPS = np.finfo(float).eps
+#: Poles closer than this fraction of their distance to the cut are one cluster.
+LINK = 0.05
 
-    Simple poles: c_1 = N(p) / (p^k D'(p)).  Roots that a root finder returns
-    as a tight cluster (a multiple root splits into ~eps^(1/m) in numpy.roots)
-    are merged when they are one multiple root: the centre is polished by
-    Newton on D^(m-1) and |D(centre)| <= 1e-12 sum|a_k centre^alpha_k| is
-    required; then c_j = (1/2 pi i) closed-integral F(s) (s - c)^(j-1) ds by
-    the trapezoidal rule on a circle of 64 points (geometric convergence: the
-    circle's radius is at most 0.3 of the distance to any other singularity).
-    Otherwise each root keeps its own simple residue."""
-    poles, parts = [], []
-    groups: list[list[complex]] = []
-    for z in p:
-        near = [g for g in groups if any(abs(z - x) <= 1e-3 * abs(z) for x in g)]
-        merged = [z] + [x for g in near for x in g]
-        groups = [g for g in groups if g not in near] + [merged]
-    d1 = _derivative_terms(den)
-    for group in groups:
-        m = len(group)
-        centre = complex(np.mean(group))
-        if integer and centre.real < 0 and abs(centre.imag) <= 1e-9 * abs(centre):
+
+class _Cluster:
+    """Poles close together (or one pole, simple or multiple) as one principal
+    part sum_j c_j (s - c)^-j about their centre c: a Laurent (multipole)
+    expansion that is exact for a multiple pole and converges geometrically
+    (ratio spread / |s - c|) for a cluster, without the huge, cancelling
+    residues of the individual poles.  Its inverse is
+    sum_j c_j t^(j-1) e^(c t) / (j-1)!."""
+
+    def __init__(self, centre: complex, coeffs: np.ndarray, errors: np.ndarray, spread: float, rho: float, count: int,
+                 paired: bool):
+        self.centre, self.coeffs, self.errors = centre, coeffs, errors
+        self.spread, self.rho, self.count = spread, rho, count
+        self.paired = paired  #: the conjugate cluster is included (2 Re of the terms)
+
+    def time_terms(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(value, error bound) of the inverse at t (real part; the conjugate cluster adds its own)."""
+        c = self.centre
+        j = np.arange(len(self.coeffs))
+        lg = np.array([math.lgamma(x + 1.0) for x in j])
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            logt = np.log(np.where(t > 0, t, 1.0))
+            powers = np.exp(np.multiply.outer(logt, j) - lg)  # t^(j-1)/(j-1)!
+            powers[t <= 0, 1:] = 0.0
+            growth = np.exp(c.real * t)
+            value = np.real((powers @ self.coeffs) * np.exp(c * t))
+            bound = (powers @ (self.errors + 8 * _EPS * np.abs(self.coeffs))) * growth
+        if self.paired:
+            return 2 * value, 2 * bound
+        return value, bound
+
+
+def _singular_distance(z: complex, fractional: bool, origin: bool) -> float:
+    """Distance from z to the branch cut (-inf, 0] (fractional) or to s = 0 (a pole there)."""
+    if fractional:
+        return abs(z) if z.real >= 0 else abs(z.imag)
+    return abs(z) if origin else math.inf
+
+
+def _clusters(num: Terms, den: Terms, k: int, p: np.ndarray, integer: bool) -> list[_Cluster]:
+    """The poles to subtract, grouped so that each group's circle is well
+    separated: poles closer than LINK times their distance to the branch cut
+    (or to s = 0) are one group (single linkage); D is the distance from a
+    group's centre to every other singularity (poles, the cut, s = 0).  The circle radius is rho = D / 3 (while the spread
+    is below D / 9; else sqrt(spread D)), so the trapezoidal rule on it
+    converges like 3^-M; the coefficients from M and 2M nodes give the error
+    estimate."""
+    fractional = not integer
+    origin = k > 0 or bool(np.any(p == 0))
+    points = [complex(z) for z in p if z != 0]
+    skip = [integer and z.real < 0 and abs(z.imag) <= 1e-9 * abs(z) for z in points]
+    groups: list[list[int]] = [[i] for i in range(len(points))]
+
+    def stats(g):
+        """(centre, spread, (distance, index) of the nearest other group, distance to the cut)."""
+        c = complex(np.mean([points[i] for i in g]))
+        spread = max(abs(points[i] - c) for i in g)
+        others = [(abs(points[j] - c), h) for h, og in enumerate(groups) if og is not g for j in og]
+        near = min(others, default=(math.inf, None))
+        return c, spread, near, _singular_distance(c, fractional, origin)
+
+    # single linkage: poles closer than LINK x (their distance to the cut, or to 0)
+    scale = [min(_singular_distance(z, fractional, origin), abs(z)) for z in points]
+    parent = list(range(len(points)))
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            i = parent[i]
+        return i
+
+    for i in range(len(points)):
+        for j in range(i + 1, len(points)):
+            if abs(points[i] - points[j]) <= LINK * min(scale[i], scale[j]):
+                parent[root(i)] = root(j)
+    members: dict[int, list[int]] = {}
+    for i in range(len(points)):
+        members.setdefault(root(i), []).append(i)
+    groups = list(members.values())
+    out = []
+    for g in groups:
+        if all(skip[i] for i in g):
             continue  # real negative poles of a rational F: what the contour is built for
-        if m > 1:
-            dm1, dm = _derivative(den, m - 1), _derivative(den, m)
-            for _ in range(20):
-                step = complex(_eval_terms(dm1, centre) / _eval_terms(dm, centre))
-                centre -= step
-                if abs(step) <= 1e-15 * abs(centre):
-                    break
-            if abs(complex(_eval_terms(den, centre))) <= 1e-12 * _scale(den, centre):
-                others = [abs(centre - x) for g in groups if g is not group for x in g]
-                radius = min(0.3 * min(others, default=math.inf), 0.05 * abs(centre))
-                if not integer and abs(np.angle(centre)) > math.pi / 2:
-                    radius = min(radius, 0.3 * abs(centre) * math.sin(math.pi - abs(np.angle(centre))))
-                theta = 2 * math.pi * np.arange(64) / 64
-                ring = radius * np.exp(1j * theta)
-                s = centre + ring
-                f = _eval_terms(num, s) / (s**k * _eval_terms(den, s))
-                poles.append(centre)
-                parts.append([complex(np.mean(f * ring**j)) for j in range(1, m + 1)])
-                continue
-        for z in group:  # simple poles (or a cluster that is not one multiple root)
-            for _ in range(3):  # polish: Newton on D
-                z = z - complex(_eval_terms(den, z) / _eval_terms(d1, z))
-            poles.append(z)
-            parts.append([complex(_eval_terms(num, z) / (z**k * _eval_terms(d1, z)))])
-    return poles, parts
+        c, spread, (d_pole, _), d_cut = stats(g)
+        if c.imag < -1e-12 * abs(c):
+            continue  # the conjugate of an upper cluster: added with it
+        d = min(d_pole, d_cut, max(abs(c), 1e-300))
+        # as large as the separation allows: F is evaluated far from the cluster,
+        # where it is well conditioned (near it, 1/D(s) carries eps/|D(s)|^2)
+        rho = d / 3 if 9 * spread <= d else math.sqrt(spread * d)
+        coeffs, errors = _laurent(num, den, k, c, rho)
+        out.append(_Cluster(c, coeffs, errors, spread, rho, len(g), paired=c.imag > 1e-12 * abs(c)))
+    return out
+
+
+def _laurent(num: Terms, den: Terms, k: int, c: complex, rho: float) -> tuple[np.ndarray, np.ndarray]:
+    """c_j = (1/2 pi i) closed-integral F(s) (s - c)^(j-1) ds, j = 1..MAX_LAURENT,
+    by the trapezoidal rule on |s - c| = rho with M and 2M nodes; returns the 2M
+    values with those below rounding dropped, and per coefficient an error bound
+    (difference of the two rules plus the rounding level)."""
+    results = []
+    for m in (RING_NODES, 2 * RING_NODES):
+        ring = rho * np.exp(2j * math.pi * np.arange(m) / m)
+        s = c + ring
+        with np.errstate(all="ignore"):
+            f = _eval_terms(num, s) / (s**k * _eval_terms(den, s))
+        if not np.all(np.isfinite(f)):
+            return np.zeros(1, dtype=complex), np.array([math.inf])
+        j = np.arange(1, MAX_LAURENT + 1)
+        ring_pow = ring[:, None] ** j[None, :]
+        results.append((f @ ring_pow / m, float(np.max(np.abs(f)))))
+    (c1, _), (c2, fmax) = results
+    noise = 64 * _EPS * fmax * rho ** np.arange(1, MAX_LAURENT + 1)
+    keep = np.nonzero(np.abs(c2) > noise)[0]
+    n_keep = int(keep[-1]) + 1 if len(keep) else 1
+    coeffs = c2[:n_keep].copy()
+    errors = np.abs(c1[:n_keep] - c2[:n_keep]) + noise[:n_keep]
+    if n_keep == MAX_LAURENT and np.abs(c2[-1]) > 1e3 * noise[-1]:
+        errors[-1] = math.inf  # the expansion has not converged: the estimate says so
+    return coeffs, errors
 
 
 class _Inverter:
@@ -170,6 +259,7 @@ class _Inverter:
     def __init__(self, tf: FOTF, k: int, kind: str):
         if not isinstance(tf, FOTF):
             raise BadInput(f"{kind} response needs an FOTF, not {type(tf).__name__}")
+        self.tf, self.kind = tf, kind
         h = tf.without_negative_powers()
         self.num, self.den, self.k = h.num, h.den, k
         # F(s) ~ (b/a) s^(growth) as s -> inf
@@ -183,10 +273,8 @@ class _Inverter:
         found = denominator_poles(self.den)
         p = found.values
         integer = all(float(e).is_integer() for _, e in self.den)
-        p = p[p != 0]
-        self.poles, self.parts = _principal_parts(self.num, self.den, k, p, integer)
-        self.zeta, self.dzeta = _contour(TALBOT_NODES)
-        self.weights = np.exp(TALBOT_NODES * self.zeta) * self.dzeta
+        self.clusters = _clusters(self.num, self.den, k, p, integer)
+        self._nodes = {n: _contour(n) for n in (TALBOT_NODES, CHECK_NODES)}
 
     def _initial_value(self, h: FOTF) -> float:
         if not h.num or self.growth < -1:
@@ -196,28 +284,46 @@ class _Inverter:
             return ratio
         return math.copysign(math.inf, ratio)
 
-    def _contour_sum(self, tb: np.ndarray, sigma: float) -> np.ndarray:
-        """The quadrature on the contour scaled by mu = sigma N / t, pole parts removed."""
-        n = TALBOT_NODES
-        scale = sigma * n / tb
-        f = _powers_sum(self.num, scale, self.zeta) / _powers_sum(self.den, scale, self.zeta)
-        z = np.multiply.outer(scale, self.zeta)
-        if self.k:
-            f /= z**self.k
-        for p, coeffs in self._active:
-            for j, c in enumerate(coeffs, start=1):
-                f -= c / (z - p) ** j
-        weights = self.weights if sigma == 1.0 else np.exp(sigma * n * self.zeta) * self.dzeta
-        return (2.0 * sigma / tb) * np.imag(f @ weights)
+    def _active(self, tb: np.ndarray) -> list[tuple[_Cluster, np.ndarray]]:
+        """Clusters subtracted at each instant: those with |c| t >= DEEP_INSIDE * N
+        (a pole deep inside the contour is integrated by it; subtracting a
+        pole near the origin would only cancel)."""
+        return [(cl, abs(cl.centre) * tb >= DEEP_INSIDE * TALBOT_NODES) for cl in self.clusters]
 
-    def _clearance(self, tb: np.ndarray, sigma: float) -> np.ndarray:
-        """Smallest |node - pole| / |pole| per instant (a node next to a subtracted
-        pole loses digits to cancellation: eps |c_m| / distance^m)."""
-        z = np.multiply.outer(sigma * TALBOT_NODES / tb, self.zeta)
-        out = np.full(tb.shape, np.inf)
-        for p, _ in self._active:
-            out = np.minimum(out, np.min(np.abs(z - p), axis=1) / abs(p))
-        return out
+    def _contour_sum(self, tb: np.ndarray, sigma: float, n: int, active) -> np.ndarray:
+        """The quadrature on the contour scaled by mu = sigma N / t, subtracted parts removed."""
+        zeta, dzeta = self._nodes[n]
+        scale = sigma * n / tb
+        with np.errstate(all="ignore"):
+            f = _powers_sum(self.num, scale, zeta) / _powers_sum(self.den, scale, zeta)
+            z = np.multiply.outer(scale, zeta)
+            if self.k:
+                f /= z**self.k
+            for cl, on in active:
+                if not np.any(on):
+                    continue
+                zs = z[on]
+                for centre, coeffs in ((cl.centre, cl.coeffs), (cl.centre.conjugate(), cl.coeffs.conjugate()))[: 1 + cl.paired]:
+                    inv = 1.0 / (zs - centre)
+                    power = np.ones(inv.shape, dtype=complex)
+                    for c in coeffs:
+                        power = power * inv
+                        f[on] -= c * power
+            weights = np.exp(sigma * n * zeta) * dzeta
+            return (2.0 * sigma / tb) * np.imag(f @ weights)
+
+    def _evaluate(self, tb: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+        """(y, error estimate) at the instants tb for the contour scale sigma."""
+        active = self._active(tb)
+        y = self._contour_sum(tb, sigma, TALBOT_NODES, active)
+        est = np.abs(y - self._contour_sum(tb, sigma, CHECK_NODES, active))
+        with np.errstate(over="ignore", invalid="ignore"):
+            for cl, on in active:
+                if np.any(on):
+                    value, bound = cl.time_terms(tb[on])
+                    y[on] += value
+                    est[on] += bound
+        return y, est
 
     def __call__(self, t: np.ndarray) -> np.ndarray:
         y = np.zeros(t.shape)
@@ -225,27 +331,33 @@ class _Inverter:
         y[t == 0] = self.y0
         tp = t[positive]
         out = np.empty(tp.shape)
-        # A pole with |p| t < 0.05 N for every t lies deep inside the contour
-        # (which crosses the real axis at 0.171 N/t): the contour accounts for
-        # it, and subtracting its (huge, for |p| -> 0) residue would only cancel.
-        t_max = float(tp.max()) if len(tp) else 0.0
-        self._active = [(p, c) for p, c in zip(self.poles, self.parts) if abs(p) * t_max >= DEEP_INSIDE * TALBOT_NODES]
         for start in range(0, len(tp), _BLOCK):
             tb = tp[start : start + _BLOCK]
-            block = self._contour_sum(tb, 1.0)
-            if self._active:
-                near = self._clearance(tb, 1.0) < CLEARANCE
-                if np.any(near):  # move the nodes: the same contour scaled by 1.1 or 1.21
-                    tn = tb[near]
-                    best = np.argmax([self._clearance(tn, sg) for sg in _SIGMAS], axis=0)
-                    values = np.array([self._contour_sum(tn, sg) for sg in _SIGMAS])
-                    block[near] = values[best, np.arange(len(tn))]
+            block, est = self._evaluate(tb, 1.0)
+            bad = ~(est <= TARGET * np.maximum(1.0, np.abs(block)))
+            for sigma in RETRY_SIGMAS:  # a node too close to a singularity: move the nodes
+                if not np.any(bad):
+                    break
+                yb, eb = self._evaluate(tb[bad], sigma)
+                better = eb < est[bad]
+                idx = np.nonzero(bad)[0][better]
+                block[idx], est[idx] = yb[better], eb[better]
+                bad = ~(est <= TARGET * np.maximum(1.0, np.abs(block)))
+            bad = ~(est <= TOLERANCE * np.maximum(1.0, np.abs(block)))
+            if np.any(bad):
+                i = int(np.nonzero(bad)[0][0])
+                if np.isinf(block[i]) and not np.isnan(block[i]):
+                    bad &= ~np.isinf(block)  # an unstable response beyond the float range: inf is the answer
+                if np.any(bad):
+                    i = int(np.nonzero(bad)[0][0])
+                    raise RunFailed(
+                        f"the {self.kind} response of {self.tf} cannot be computed to {TOLERANCE:g} "
+                        f"at t = {tb[i]:.6g} s (error estimate {est[i]:.2g} for |y| = {abs(block[i]):.3g}); "
+                        "the poles are too close to each other or to the branch cut"
+                    )
             out[start : start + _BLOCK] = block
-        with np.errstate(over="ignore", invalid="ignore"):  # an unstable pole may overflow: inf is the answer
-            for p, coeffs in self._active:
-                # L^-1{c_j / (s - p)^j} = c_j t^(j-1) e^(p t) / (j-1)!
-                poly = sum(c * tp ** (j - 1) / math.factorial(j - 1) for j, c in enumerate(coeffs, start=1))
-                out += np.real(poly * np.exp(p * tp))
+        if np.any(np.isnan(out)):
+            raise RunFailed(f"the {self.kind} response of {self.tf} is not a number (overflow in its terms)")
         y[positive] = out
         return y
 
