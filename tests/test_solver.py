@@ -96,7 +96,7 @@ def test_memory_grows_past_capacity():
     u = np.cos(np.arange(100) * 0.1)
     small = FOStepper(tf, 1e-2, capacity=16).run(u)
     large = FOStepper(tf, 1e-2, capacity=200).run(u)
-    np.testing.assert_array_equal(small, large)
+    np.testing.assert_allclose(small, large, rtol=0, atol=1e-14)  # the same sums, blocked differently
     zs, zl = ZOHStepper(tf, 1e-2, capacity=16), ZOHStepper(tf, 1e-2, capacity=200)
     np.testing.assert_allclose([zs.step(x) for x in u], [zl.step(x) for x in u], atol=1e-13)
 

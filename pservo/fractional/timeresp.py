@@ -297,20 +297,26 @@ class _Inverter:
         with np.errstate(all="ignore"):
             f = _powers_sum(self.num, scale, zeta) / _powers_sum(self.den, scale, zeta)
             z = np.multiply.outer(scale, zeta)
-            if self.k:
-                f /= z**self.k
+            for _ in range(self.k):  # (a complex power of an array is slow: divide k times)
+                f /= z
             for cl, on in active:
                 if not np.any(on):
                     continue
-                zs = z[on]
+                every = bool(np.all(on))
+                zs = z if every else z[on]
+                part = np.zeros(zs.shape, dtype=complex)
                 for centre, coeffs in ((cl.centre, cl.coeffs), (cl.centre.conjugate(), cl.coeffs.conjugate()))[: 1 + cl.paired]:
                     inv = 1.0 / (zs - centre)
-                    power = np.ones(inv.shape, dtype=complex)
-                    for c in coeffs:
-                        power = power * inv
-                        f[on] -= c * power
+                    acc = np.full(zs.shape, coeffs[-1], dtype=complex)
+                    for c in coeffs[-2::-1]:  # Horner in 1/(s - c)
+                        acc = acc * inv + c
+                    part += acc * inv
+                if every:
+                    f -= part
+                else:
+                    f[on] -= part
             weights = np.exp(sigma * n * zeta) * dzeta
-            return (2.0 * sigma / tb) * np.imag(f @ weights)
+            return (2.0 * sigma / tb) * np.imag((f * weights).sum(axis=1))  # not BLAS: no threads
 
     def _evaluate(self, tb: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
         """(y, error estimate) at the instants tb for the contour scale sigma."""
