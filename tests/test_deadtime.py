@@ -98,3 +98,68 @@ def test_zoh_pulse_response_with_a_delay_of_a_fraction_of_a_sample():
     tt = dt * np.arange(20)
     s_exact = np.where(tt >= t_d, 1 - np.exp(-(tt - t_d)), 0.0)
     assert np.max(np.abs(g - np.diff(s_exact, prepend=0.0))) < 1e-14
+
+
+def _device_run(tf, commands, ts=1e-3):
+    from pservo.devices.model import ModelDevice
+
+    dev = ModelDevice(tf, seed=1, initial_position_m=0.0)
+    out = []
+    for u in commands:
+        dev.command(dev.valve.centre_v + u)
+        dev.advance(ts)
+        out.append(dev.position_m)
+    return np.array(out)
+
+
+@pytest.mark.parametrize("t_d", [0.0025, 0.003, 0.0001])
+def test_model_device_rational_with_dead_time_is_the_shifted_zoh(t_d):
+    # held unit command from t = 0 on 1/(s+1) delayed by T: y(t) = 1 - e^-(t - T) for t >= T
+    y = _device_run(parse(f"exp(-{t_d}*s)/(s+1)"), np.ones(50))
+    t = 1e-3 * np.arange(1, 51)
+    exact = np.where(t >= t_d, 1 - np.exp(-(t - t_d)), 0.0)
+    assert np.max(np.abs(y - exact)) < 1e-14
+    # random held commands: superposition of shifted exact pulses
+    rng = np.random.default_rng(4)
+    u = rng.uniform(-1, 1, 200)
+    y = _device_run(parse(f"exp(-{t_d}*s)/(s+1)"), u)
+    grid = 1e-3 * np.arange(0, 202)
+    s_exact = np.where(grid >= t_d, 1 - np.exp(-(grid - t_d)), 0.0)
+    g = np.diff(s_exact)  # g[m-1] = S(m ts) - S((m-1) ts)
+    ref = np.array([sum(u[k] * g[n - k] for k in range(n + 1)) for n in range(200)])
+    assert np.max(np.abs(y - ref)) < 1e-13
+
+
+def test_model_device_fractional_with_dead_time_is_the_shifted_step():
+    t_d = 0.0105
+    y = _device_run(parse(f"exp(-{t_d}*s)/(s^0.5+1)"), np.ones(300))
+    t = 1e-3 * np.arange(1, 301)
+    exact = np.where(t >= t_d, 1 - erfcx(np.sqrt(np.clip(t - t_d, 0, None))), 0.0)
+    assert np.max(np.abs(y - exact)) < 1e-13
+
+
+def test_sampled_loop_with_plant_dead_time_matches_the_recurrence():
+    # integrator plant exp(-2 dt s)/s, P controller: y_{n+1} = y_n + dt u_{n-2} exactly
+    from pservo.fractional.solver import simulate_loop
+
+    dt, k, n = 1e-2, 3.0, 300
+    y, u = simulate_loop(parse(f"exp(-{2 * dt}*s)/s"), parse(f"{k}"), np.ones(n), dt)
+    ref_y, ref_u = np.zeros(n), np.zeros(n)
+    for i in range(n):
+        ref_u[i] = k * (1.0 - ref_y[i])
+        if i + 1 < n:
+            ref_y[i + 1] = ref_y[i] + dt * (ref_u[i - 2] if i >= 2 else 0.0)
+    assert np.max(np.abs(y - ref_y)) < 1e-12
+    assert np.max(np.abs(u - ref_u)) < 1e-11
+
+
+def test_fostepper_integer_sample_delay_and_refusal():
+    from pservo.fractional.solver import FOStepper
+
+    h = 1e-3
+    plain = FOStepper(parse("1/(s^0.5+1)"), h).run(np.sin(np.arange(100) * 0.05))
+    late = FOStepper(parse(f"exp(-{3 * h}*s)/(s^0.5+1)"), h).run(np.sin(np.arange(100) * 0.05))
+    np.testing.assert_allclose(late[3:], plain[:-3], rtol=0, atol=1e-15)
+    assert np.all(late[:3] == 0.0)
+    with pytest.raises(BadInput):
+        FOStepper(parse(f"exp(-{2.5 * h}*s)/(s+1)"), h)

@@ -136,7 +136,9 @@ def discretise_plant(tf: FOTF, ts: float, horizon_samples: int | None = None) ->
     if not tf.is_strictly_proper:
         raise BadInput(f"the plant {tf} must be strictly proper (no direct feed-through from valve to position)")
     empty = np.zeros(0)
-    if tf.is_integer_order:
+    if tf.delay < 0:
+        raise BadInput(f"the plant {tf} is not causal (negative dead time)")
+    if tf.is_integer_order and not tf.has_delay:  # (a dead time: the pulse-response form below, which shifts exactly)
         num, den = tf.num_den_polys()
         a, b, c, d = scipy.signal.tf2ss(num, den)
         return SampledPlant(_zoh(a, b, c, d, ts), empty, empty, empty, 0)

@@ -11,15 +11,20 @@ command of that instant; both paths below are exact for that input:
   "Computing integrals involving the matrix exponential", IEEE TAC 23 (1978)
   395-404): x_{n+1} = Ad x_n + Bd u_n, y_{n+1} = C x_{n+1} + D u_n. Exact to
   rounding for the low orders of the paper's models (the companion form loses
-  accuracy at high orders, beyond about 10). Constant cost per sample.
+  accuracy at high orders, beyond about 10). Constant cost per sample.  A dead
+  time T = (d + f) ts (0 <= f < 1) delays the held input: over one interval the
+  plant sees u_{n-d-1} for f ts and then u_{n-d}, so
+  x_{n+1} = Ad x_n + (G(ts) - G((1-f) ts)) u_{n-d-1} + G((1-f) ts) u_{n-d},
+  G(tau) = int_0^tau e^{A s} ds B (exact, the modified z-transform).
 - fractional-order models (long memory): superposition of held steps,
 
-      y_n = y0 + sum_{k<n} (u_k - u_{k-1}) g((n - k) ts),    u_{-1} = 0,
+      y_n = y0 + sum_{k<n} g_(n-k) u_k,   g_m = S(m ts) - S((m-1) ts),
 
-  with g the unit step response from ``pservo.fractional.timeresp.step_response``
-  (its docstring states its method and accuracy), sampled in chunks that double
-  as the run grows. Cost per sample: one dot product over the history, O(n):
-  14 s at 1 ms is about 10^8 multiply-adds in all (bench/sim_speed.py).
+  with S the unit step response from ``pservo.fractional.timeresp.step_response``
+  (its docstring states its method and its checked error; a dead time is an
+  exact shift of S).  The sum over the whole history is an online convolution
+  (:class:`pservo.fractional.solver.OnlineConvolution`): O(log^2 n) per
+  sample, nothing truncated.
 """
 
 from __future__ import annotations
@@ -34,19 +39,6 @@ from pservo.errors import BadInput
 from pservo.fractional import FOTF
 
 _FIRST_CHUNK = 1024  # samples of the step response computed at the first advance
-
-
-def _history_dot(du: np.ndarray, g_rev: np.ndarray, n: int) -> float:
-    """sum_{k<n} du[k] g[n-k], with g_rev = g reversed (g[n-k] = g_rev[last-n+k]).
-
-    In blocks of 4096: numpy's dot hands longer vectors to multithreaded BLAS,
-    which on a loaded machine costs 20-100 times more than it saves."""
-    last = g_rev.size - 1
-    total = 0.0
-    for k0 in range(0, n, 4096):
-        k1 = min(n, k0 + 4096)
-        total += float(np.dot(du[k0:k1], g_rev[last - n + k0 : last - n + k1]))
-    return total
 
 
 def model_options(section: dict, where: str = "[model]") -> dict:
@@ -69,12 +61,13 @@ def model_options(section: dict, where: str = "[model]") -> dict:
 
 class _RationalZOH:
     """Exact ZOH propagation of a rational model: ``step(u)`` holds u (V) over
-    one sample interval and returns the output at the next instant."""
+    one sample interval and returns the output at the next instant (a dead
+    time: module docstring)."""
 
     def __init__(self, tf: FOTF, ts: float):
         import scipy.linalg
 
-        num, den = tf.num_den_polys()
+        num, den = tf.without_delay().num_den_polys()
         den = np.trim_zeros(np.asarray(den, dtype=float), "f")
         num = np.trim_zeros(np.asarray(num, dtype=float), "f")
         num, den = num / den[0], den / den[0]
@@ -91,11 +84,23 @@ class _RationalZOH:
             aug[n - 1, n] = 1.0
         e = scipy.linalg.expm(aug * ts)
         self._ad, self._bd = e[:n, :n], e[:n, n]
+        delay = tf.delay / ts
+        self._d_samples = int(math.floor(delay + 1e-9))
+        frac = max(0.0, delay - self._d_samples)
+        if frac > 1e-9:
+            g_rest = scipy.linalg.expm(aug * (1.0 - frac) * ts)[:n, n]  # G((1-f) ts)
+            self._b_late, self._b_now = self._bd - g_rest, g_rest
+        else:
+            self._b_late, self._b_now = np.zeros(n), self._bd
+        self._queue = [0.0] * (self._d_samples + 1)  # u_{n-d-1}, ..., u_n
         self._x = np.zeros(n)
 
     def step(self, u: float) -> float:
-        self._x = self._ad @ self._x + self._bd * u
-        return float(self._c @ self._x) + self._d * u
+        self._queue.append(float(u))
+        late = self._queue.pop(0)  # u_{n-d-1}
+        now = self._queue[0]  # u_{n-d}
+        self._x = self._ad @ self._x + self._b_late * late + self._b_now * now
+        return float(self._c @ self._x) + self._d * now
 
 
 class _FractionalStep:
@@ -124,30 +129,22 @@ class _FractionalStep:
 
 
 class _Superposition:
-    """y_n - y0 as a sum of held steps over the whole command history (any
-    model with a step-response source; used for fractional orders)."""
+    """y_n - y0 = sum_{k<n} g_(n-k) u_k over the whole command history (any
+    model with a step-response source; used for fractional orders), as an
+    online convolution (O(log^2 n) per sample)."""
 
     def __init__(self, source: _FractionalStep):
-        self._source = source
-        self._g = np.zeros(0)  # g(j ts), j = 0 .. len-1
-        self._g_rev = np.zeros(0)  # g reversed: a forward, contiguous slice is g[n], ..., g[1]
-        self._du = np.zeros(_FIRST_CHUNK)  # command increments u_k - u_{k-1} (V)
-        self._n = 0  # commands so far
-        self._u_prev = 0.0
+        from pservo.fractional.solver import OnlineConvolution
+
+        def kernel(n0: int, n1: int) -> np.ndarray:
+            s = source.samples(max(n0 - 1, 0), n1)
+            return np.diff(s, prepend=0.0) if n0 == 0 else np.diff(s)
+
+        self._conv = OnlineConvolution(kernel, _FIRST_CHUNK)
 
     def step(self, u: float) -> float:
-        n = self._n
-        if n >= self._du.size:
-            self._du = np.concatenate([self._du, np.zeros(self._du.size)])
-        self._du[n] = u - self._u_prev
-        self._u_prev = u
-        n += 1
-        if n >= self._g.size:
-            size = max(_FIRST_CHUNK, 2 * self._g.size)
-            self._g = np.concatenate([self._g, self._source.samples(self._g.size, size)])
-            self._g_rev = self._g[::-1].copy()
-        self._n = n
-        return _history_dot(self._du, self._g_rev, n)
+        self._conv.push(float(u))
+        return self._conv.history()
 
 
 class ModelDevice(Device):
