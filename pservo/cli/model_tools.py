@@ -7,6 +7,14 @@ controller C (exact: :mod:`pservo.fractional.timeresp`); csv columns ``t,y``.
 ``bode SYSTEM``: the exact frequency response of a model or a controller; with
 ``--ts`` (controllers) also that of the real-time discrete implementation;
 csv columns ``w,mag_db,phase_deg`` then ``mag_db_impl,phase_deg_impl``.
+
+``margins PLANT --controller C``: gain and phase margins with their crossover
+frequencies, Ms and where it peaks, the closed-loop bandwidth and the Nyquist
+verdict of the loop L = P C (exact for fractional orders and dead time:
+:mod:`pservo.fractional.margins`).
+
+``nyquist PLANT --controller C``: L(jw) as csv (``w,re,im``) or a plot with the
+unit circle and the Ms circle.
 """
 
 from __future__ import annotations
@@ -120,6 +128,11 @@ def response_cmd(app: AppContext, plant: str, controller, kind: str, t_end: floa
         raise BadInput(f"{n} samples is too many (at most 10 000 000): raise --dt or lower --t-end")
     tf = resolve_model(plant).tf
     system = tf
+    if controller is not None and tf.has_delay:
+        raise BadInput(
+            f"the loop around {tf} has a dead time: its closed loop is not a transfer function in s, so it has no "
+            "exact inversion here ('pservo margins' gives its stability; sampled loops simulate it)"
+        )
     if controller is not None:
         system = (tf * _controller_tf(controller)).feedback()
     if controller is not None:
@@ -203,4 +216,97 @@ def bode_cmd(app: AppContext, system_spec: str, w_min: float, w_max: float, poin
         app.err.print(f"plot: {plain(plot)}")
 
 
-COMMANDS: list = [response_cmd, bode_cmd]
+def _loop_tf(plant: str, controller):
+    from pservo.store.modelfile import resolve_model
+
+    refuse_directory(plant, "a model file or expression")
+    tf = resolve_model(plant).tf
+    loop = tf if controller is None else tf * _controller_tf(controller)
+    if loop.relative_degree < 0:
+        raise BadInput(f"the loop {loop} is improper (relative degree {loop.relative_degree:g}): no margins")
+    return loop
+
+
+_MARGIN_ROWS = [
+    ("gain_margin", "gain margin", ""),
+    ("gain_margin_db", "gain margin", "dB"),
+    ("phase_crossover", "phase crossover", "rad/s"),
+    ("phase_margin_deg", "phase margin", "deg"),
+    ("gain_crossover", "gain crossover", "rad/s"),
+    ("ms", "Ms (max |S|)", ""),
+    ("ms_frequency", "Ms at", "rad/s"),
+    ("bandwidth", "closed-loop bandwidth (-3 dB)", "rad/s"),
+    ("delay", "dead time", "s"),
+    ("open_loop_rhp_poles", "open-loop poles in Re s > 0", ""),
+    ("closed_loop_rhp_poles", "closed-loop poles in Re s > 0", ""),
+    ("closed_loop_stable", "closed loop stable", ""),
+]
+
+
+@click.command("margins")
+@click.argument("plant", metavar="PLANT")
+@click.option("--controller", "controller", metavar="C",
+              help="The controller C of the loop L = P C: pid, fopid, a controller file or a sum of k*s^a (none: L = PLANT).")
+@click.option("--format", "fmt", type=click.Choice(FORMATS), default="table", show_default=True)
+@click.pass_obj
+def margins_cmd(app: AppContext, plant: str, controller, fmt: str):
+    """Gain and phase margins, Ms, bandwidth and Nyquist stability of the loop
+    PLANT x C under unity negative feedback; exact for fractional orders and
+    dead time exp(-T*s)."""
+    from pservo.fractional.margins import margins
+
+    loop = _loop_tf(plant, controller)
+    m = margins(loop).as_dict()
+    if fmt == "json":
+        out = {"loop": str(loop)}
+        out.update({k: (v if isinstance(v, (bool, int)) else _json_number(float(v))) for k, v in m.items()})
+        click.echo(json.dumps(out))
+    elif fmt == "csv":
+        names = [k for k, _, _ in _MARGIN_ROWS]
+        click.echo(",".join(names))
+        click.echo(",".join(str(m[k]).lower() if isinstance(m[k], bool) else (str(m[k]) if isinstance(m[k], int) else _number(float(m[k]))) for k in names))
+    else:
+        from rich.table import Table
+
+        table = Table(title=f"margins of L = {loop}")
+        table.add_column("quantity")
+        table.add_column("value", justify="right")
+        table.add_column("unit")
+        for key, label, unit in _MARGIN_ROWS:
+            v = m[key]
+            text = ("yes" if v else "NO") if isinstance(v, bool) else (str(v) if isinstance(v, int) else f"{float(v):.6g}")
+            table.add_row(label, text, unit)
+        app.out.print(table)
+    if not m["closed_loop_stable"]:
+        app.err.print(f"[yellow]note:[/] the closed loop is not stable ({m['closed_loop_rhp_poles']} poles in Re s > 0)")
+
+
+@click.command("nyquist")
+@click.argument("plant", metavar="PLANT")
+@click.option("--controller", "controller", metavar="C",
+              help="The controller C of the loop L = P C: pid, fopid, a controller file or a sum of k*s^a (none: L = PLANT).")
+@click.option("--points", type=click.IntRange(min=10, max=1_000_000), default=2000, show_default=True,
+              help="Log-spaced frequencies.")
+@click.option("--format", "fmt", type=click.Choice(FORMATS), default="table", show_default=True)
+@click.option("--plot", type=click.Path(dir_okay=False, path_type=Path), metavar="FILE",
+              help="Also draw it (PNG) with the unit circle and the Ms circle.")
+@click.pass_obj
+def nyquist_cmd(app: AppContext, plant: str, controller, points: int, fmt: str, plot):
+    """Nyquist curve L(jw) of the loop PLANT x C (exact, dead time included):
+    csv columns w,re,im; --plot draws the unit circle and the Ms circle."""
+    from pservo.fractional.margins import margins, nyquist_curve
+
+    _check_plot(plot)
+    loop = _loop_tf(plant, controller)
+    w, h = nyquist_curve(loop, points)
+    m = margins(loop)
+    meta = {"loop": str(loop), "ms": _json_number(float(m.ms)), "closed_loop_stable": m.stable}
+    _emit(app, fmt, {"w": w, "re": h.real, "im": h.imag}, meta, f"Nyquist curve of L = {loop}")
+    if plot is not None:
+        from pservo.analysis.nyquistplot import nyquist_figure
+
+        nyquist_figure(h, plot, float(m.ms), title=f"L = {loop}")
+        app.err.print(f"plot: {plain(plot)}")
+
+
+COMMANDS: list = [response_cmd, bode_cmd, margins_cmd, nyquist_cmd]
