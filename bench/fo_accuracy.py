@@ -6,7 +6,12 @@ needs Python >= 3.12 and is checked for).
 References (independent of pservo): 1 - E_a(-t^a) by the Mittag-Leffler power
 series at 50 digits (mpmath), every 10th sample of the [0, 5] s, 1 ms grid plus
 the first 50; the paper's loop by mpmath's de Hoog inversion at 25 digits on 15
-instants in [0, 1.4] s. Prints one table; takes about half a minute.
+instants in [0, 1.4] s; repeated and clustered poles by the series of the
+Prabhakar (three-parameter Mittag-Leffler) function at 60 digits.  A second
+table: the time-stepping solver's cost against the number of steps, 1e3 to
+1e6 (goal: linear, 1e6 steps of the paper's sampled loop within 10 s) and its
+error against the exact responses at dt = 1e-3.  Prints the load average:
+the machine is shared.  Takes a few minutes.
 """
 
 from __future__ import annotations
@@ -58,6 +63,43 @@ def ml_step(a, ts):
             for c in coef:
                 acc = acc * z + c
             out.append(float(1 - acc))
+    return np.array(out)
+
+
+def prabhakar_step(a, g, lam, ts):
+    """Step response of 1/(s^a + lam)^g: t^(a g) E^g_(a, a g + 1)(-lam t^a) (series, 60 digits)."""
+    out = []
+    with mp.workdps(60):
+        a, lam = mp.mpf(a), mp.mpf(lam)
+        for tt in ts:
+            tt = mp.mpf(float(tt))
+            z, total, k, poch = -lam * tt**a, mp.mpf(0), 0, mp.mpf(1)
+            while True:
+                term = poch * z**k / (mp.factorial(k) * mp.gamma(a * k + a * g + 1))
+                total += term
+                if k > 10 and abs(term) < mp.mpf(10) ** -40 * max(1, abs(total)):
+                    break
+                poch *= g + k
+                k += 1
+            out.append(float(tt ** (a * g) * total))
+    return np.array(out)
+
+
+def cluster_step(a, lam2, ts):
+    """Step response of 1/((s^a+1)(s^a+lam2)) as one series (60 digits)."""
+    out = []
+    with mp.workdps(60):
+        a, lam2 = mp.mpf(a), mp.mpf(lam2)
+        e = lam2 - 1
+        for tt in ts:
+            z, total, k = mp.mpf(float(tt)) ** a, mp.mpf(0), 0
+            while True:
+                term = (-z) ** k * (1 - lam2**k) / e / mp.gamma(a * k + a + 1)
+                total += term
+                if k > 10 and abs(term) < mp.mpf(10) ** -40:
+                    break
+                k += 1
+            out.append(float(z * total))
     return np.array(out)
 
 
@@ -115,8 +157,9 @@ def main() -> None:
         y, dt_s = timed(lambda: step_response(tf, t))
         table.add_row(case, "pservo timeresp (Talbot)", f"{np.max(np.abs(y[idx] - ref)):.1e}", f"{dt_s:.3f}")
         for method in ("gl", "bdf2"):
-            y, dt_s = timed(lambda: FOStepper(tf, 1e-3, method).run(np.ones_like(t)), repeat=1)
-            table.add_row("", f"pservo FOStepper {method}", f"{np.max(np.abs(y[idx] - ref)):.1e}", f"{dt_s:.3f}")
+            for start in ("exact", "none"):  # exact: the step's response from the inversion (a step is then exact)
+                y, dt_s = timed(lambda: FOStepper(tf, 1e-3, method, start=start).run(np.ones_like(t)), repeat=1)
+                table.add_row("", f"pservo FOStepper {method}, start={start}", f"{np.max(np.abs(y[idx] - ref)):.1e}", f"{dt_s:.3f}")
         try:
             sys = peer_lag(a)
             (_, y), dt_s = timed(lambda: control.step_response(sys, t), repeat=1)
@@ -135,8 +178,8 @@ def main() -> None:
     y, dt_s = timed(lambda: step_response(loop, t))
     table.add_row(case, "pservo timeresp (Talbot)", f"{np.max(np.abs(y[ridx] - ref)):.1e}", f"{dt_s:.3f}")
     for method in ("gl", "bdf2"):
-        y, dt_s = timed(lambda: FOStepper(loop, 1e-3, method).run(np.ones_like(t)), repeat=1)
-        table.add_row("", f"pservo FOStepper {method} (closed loop)", f"{np.max(np.abs(y[ridx] - ref)):.1e}", f"{dt_s:.3f}")
+        y, dt_s = timed(lambda: FOStepper(loop, 1e-3, method, start="none").run(np.ones_like(t)), repeat=1)
+        table.add_row("", f"pservo FOStepper {method} (closed loop, start=none)", f"{np.max(np.abs(y[ridx] - ref)):.1e}", f"{dt_s:.3f}")
     (y, _), dt_s = timed(lambda: simulate_loop(h, c, np.ones_like(t), 1e-3), repeat=1)
     table.add_row("", "pservo simulate_loop (sampled, ZOH)", f"{np.max(np.abs(y[ridx] - ref)):.1e}", f"{dt_s:.3f}")
     for band in ((1e-2, 1e3, 2), (1e-2, 1e3, 3), (1e-3, 1e4, 5)):
@@ -164,10 +207,77 @@ def main() -> None:
     _, dt_s = timed(lambda: zoh_response(h, u, 1e-3))
     table.add_row("ZOH random input on H_FO, 14 s at 1 ms", "pservo zoh_response", "(speed)", f"{dt_s:.3f}")
 
+    # repeated and clustered fractional poles (issue 11)
+    t = np.arange(5001) * 1e-3
+    pick = np.r_[np.arange(1, 5001, 97), np.arange(1380, 1420, 3), 5000]
+    for a, g in ((1.5, 2), (1.8, 2), (1.9, 2), (1.5, 3), (1.9, 3)):
+        case = f"step 1/(s^{a}+1)^{g}, [0,5] s"
+        y, dt_s = timed(lambda: step_response(parse(f"1/(s^{a}+1)^{g}"), t), repeat=1)
+        table.add_row(case, "pservo timeresp (Laurent parts)", f"{np.max(np.abs(y[pick] - prabhakar_step(a, g, 1.0, t[pick]))):.1e}", f"{dt_s:.3f}")
+    for e in (1e-3, 1e-4, 1e-5):
+        lam2 = 1.0 + e
+        case = f"step 1/((s^1.5+1)(s^1.5+1+{e:g})), [0,5] s"
+        y, dt_s = timed(lambda: step_response(parse(f"1/((s^1.5+1)*(s^1.5+{lam2!r}))"), t), repeat=1)
+        table.add_row(case, "pservo timeresp (cluster expansion)", f"{np.max(np.abs(y[pick] - cluster_step(1.5, lam2, t[pick]))):.1e}", f"{dt_s:.3f}")
+
     console = Console(width=140)
     console.print(table)
+    console.print(solver_table())
+    console.print(f"load average: {open('/proc/loadavg').read().strip()}")
     fotf_here = importlib.util.find_spec("fotf") is not None
     console.print(f"peer `fotf`: {'installed' if fotf_here else 'not installed (needs Python >= 3.12)'}")
+
+
+def solver_table() -> Table:
+    """Cost of the time-stepping solver against the number of steps (dt = 1 ms)."""
+    from pservo.fractional.solver import ZOHStepper
+    from pservo.fractional.timeresp import ramp_response
+
+    table = Table(title="time-stepping solver: cost against steps (dt = 1 ms), error against exact responses")
+    for col in ("case", "steps", "time (s)", "us/step", "max abs error"):
+        table.add_column(col, justify="left" if col == "case" else "right")
+    h, c = parse(H_FO), parse(C_FO)
+    simulate_loop(h, c, np.ones(300), 1e-3, -5.0, 5.0)  # compile once
+    for n in (1_000, 10_000, 100_000, 1_000_000):
+        t0 = time.perf_counter()
+        simulate_loop(h, c, np.ones(n), 1e-3, -5.0, 5.0)
+        dt_s = time.perf_counter() - t0
+        table.add_row("paper's sampled loop, valve limits +-5 V (simulate_loop)", f"{n:.0e}", f"{dt_s:.2f}", f"{1e6 * dt_s / n:.1f}", "")
+    # the fast sums against the direct O(n^2) sums of the same loop
+    n = 4000
+    y_fast, u_fast = simulate_loop(h, c, np.ones(n), 1e-3, -5.0, 5.0)
+    a = np.zeros(n + 1)
+    from pservo.fractional.solver import _operator
+    from pservo.fractional.timeresp import zoh_pulse_response
+
+    a, b, g = _operator(c.den, n, 1e-3, "bdf2"), _operator(c.num, n, 1e-3, "bdf2"), zoh_pulse_response(h, n + 1, 1e-3)
+    y, u, e, v = np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n)
+    for m in range(n):
+        y[m] = float(np.sum(g[m:0:-1] * u[:m])) if m else 0.0
+        e[m] = 1.0 - y[m]
+        v[m] = (float(np.sum(b[m::-1] * e[: m + 1])) - float(np.sum(a[m:0:-1] * v[:m]))) / a[0]
+        u[m] = min(max(v[m], -5.0), 5.0)
+    table.add_row("  same loop, fast sums vs direct O(n^2) sums", f"{n}", "", "", f"{np.max(np.abs(y_fast - y)):.1e}")
+    for a_ in (0.5, 1.5):
+        tf = parse(f"1/(s^{a_}+1)")
+        for n in (1_000, 10_000, 100_000):
+            tt = np.arange(n) * 1e-3
+            t0 = time.perf_counter()
+            y = FOStepper(tf, 1e-3).run(tt)
+            dt_s = time.perf_counter() - t0
+            err = np.max(np.abs(y - ramp_response(tf, tt))) if n <= 100_000 else float("nan")
+            table.add_row(f"FOStepper bdf2, ramp into 1/(s^{a_}+1) (Python per step)", f"{n:.0e}", f"{dt_s:.2f}", f"{1e6 * dt_s / n:.1f}", f"{err:.1e}")
+        y = FOStepper(tf, 1e-3).run(np.ones(5001))
+        table.add_row(f"FOStepper bdf2, step into 1/(s^{a_}+1): y(0) = {y[0]:g}", "5e3", "", "", f"{np.max(np.abs(y - step_response(tf, np.arange(5001) * 1e-3))):.1e}")
+    z = ZOHStepper(h, 1e-3)
+    rng = np.random.default_rng(2)
+    u = rng.uniform(-1, 1, 100_000)
+    t0 = time.perf_counter()
+    out = np.array([z.step(x) for x in u])
+    dt_s = time.perf_counter() - t0
+    ref = zoh_response(h, u, 1e-3)
+    table.add_row("ZOHStepper on H_FO, random held input (vs FFT of exact pulses)", "1e5", f"{dt_s:.2f}", f"{1e6 * dt_s / len(u):.1f}", f"{np.max(np.abs(out[:-1] - ref[1:])):.1e}")
+    return table
 
 
 if __name__ == "__main__":

@@ -14,8 +14,18 @@ the Taylor coefficients of delta(z)^alpha:
   inputs that start from zero (see below).
 
 One step solves sum_j A_j y_(n-j) = sum_j B_j u_(n-j) for y_n, with
-A_j = sum_k a_k h^-alpha_k omega_j^(alpha_k) (B likewise): the cost of step n is
-two dot products of length n (the memory of a fractional operator).
+A_j = sum_k a_k h^-alpha_k omega_j^(alpha_k) (B likewise).  The two memory sums
+(the whole history: nothing is truncated) are online convolutions
+(:class:`OnlineConvolution`, Hairer-Lubich-Schlichte blocks, FFT for the long
+ones): O(log^2 n) amortised per step, equal to the direct sums to rounding
+(measured 2e-13 on the paper's loop over 4000 steps).
+
+Start: for a proper tf the first sample is the height of a step whose
+response u_0 S(t) is exact (:func:`pservo.fractional.timeresp.step_response`);
+the quadrature handles u - u_0, which starts from zero (Lubich's remedy for
+the t^a behaviour at 0).  So y_0 = u_0 H(inf) (0 for 1/(s^0.5+1), which was
+1/(1 + h^-0.5) before), a step input is exact to 1e-14, and the rows "step"
+below improve to that; ``start="none"`` gives the plain quadrature.
 Measured (tests/test_solver.py, against the exact responses of
 :mod:`pservo.fractional.timeresp`) on 1/(s^a + 1) at h = 1e-3 over [0, 5] s:
 
@@ -26,6 +36,9 @@ ramp t        6.9e-5      4.2e-4      1.9e-6      2.7e-7
 step, t>=0.1  6.7e-4      7.7e-4      5.3e-4      3.6e-4
 step, t<0.1   3.1e-2      4.4e-4      2.5e-2      1.8e-4
 ============  ==========  ==========  ==========  ==========
+
+(the step rows with ``start="none"``; with the default exact start, below, a
+step input is exact to 1e-14.)
 
 GL is first order; BDF2 is of order min(2, 1 + a) for inputs that start
 continuously from zero (the ramp: error / 2.7 and / 4.0 per halving of h), but,
@@ -46,8 +59,9 @@ loop P C / (1 + P C) at first order in h (the hold acts as a half-sample delay):
 for the paper's H_FO with C_FO, max abs error on the unit step over [0, 1.4] s
 is 2.1e-2 at h = 1e-3 and 2.0e-3 at h = 1e-4 with BDF2 (measured; the tests
 check the first order between 2 and 1 ms).
-Cost: the memories grow, O(n^2) in all; 14 000 samples (14 s at 1 ms) of that
-loop take 0.5 s here.
+Cost: a compiled loop (numba) for the short blocks, FFT for the long ones:
+O(n log^2 n) in all, no BLAS (no thread contention); bench/fo_accuracy.py
+prints the cost against 1e3 .. 1e6 steps.
 """
 
 from __future__ import annotations

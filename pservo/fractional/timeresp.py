@@ -23,33 +23,56 @@ convergence rate of the three (W-T 2006) and it stays on the principal sheet
 (|arg s| < 2.6 rad) where s^a is the principal power. Its weakness, shared by
 all contours scaled like N/t, is that poles off the negative real axis (the
 lightly damped poles of a closed loop, the poles of 1/(s^a+1) with 1 < a < 2 at
-arg s = +-pi/a, any unstable pole) can lie outside it at large t.  They are
-therefore located on the principal sheet (:mod:`pservo.fractional.stability`:
-Newton in log s, checked by the argument principle), and their principal
-parts r_p/(s - p) are subtracted from F before the inversion and added back
-exactly as r_p e^(p t), r_p = N(p) / (p^k D'(p)); a multiple pole of order m
-has its m Laurent coefficients subtracted and c_j t^(j-1) e^(p t) / (j-1)!
-added (:func:`_principal_parts`).  What is left is analytic off the negative
-real axis, the case the contour is optimal for.  A node that falls within 2 %
-of |p| of a subtracted pole would lose digits to cancellation; for those
-instants the contour is scaled by 1.1 or 1.21 (whichever keeps the nodes
-further away).  Poles within 0.05 rad of the cut, and poles so small that
-|p| t < 0.05 N for every requested t (deep inside the contour, whose
-residues grow like 1/|p| and would only cancel), are left to the contour,
-which encloses them.  t = 0 is the initial-value theorem,
-y(0+) = lim s F(s), s -> +inf.
+arg s = +-pi/a, any unstable pole) can lie outside it, or close to it, at some
+t.  They are therefore located on the principal sheet
+(:mod:`pservo.fractional.stability`: Newton in log s, multiple zeros grouped
+and counted by the argument principle) and subtracted before the inversion.
 
-Measured accuracy (tests/test_timeresp.py, bench/fo_accuracy.py), against
-independent references: on the uniform grid [0, 5] s, dt = 1e-3, the step of
-1/(s^a+1), a in {0.3, 0.5, 0.8, 1.2, 1.5, 1.8}: max abs error <= 5e-14
-(Mittag-Leffler series in mpmath); the paper's loop H_FO C_FO / (1 + H_FO C_FO)
-on [0, 1.4] s: <= 5e-14 (mpmath de Hoog at 25 digits); 25 random FOPID loops
-on H_FO at 0.02, 0.3, 2 s: <= 2e-14 (mpmath Talbot, 40 digits, 300 terms); a
-loop with poles at -0.04 +- 40.5j to 6 s: agrees with the Bromwich integral by
-QUADPACK (1e-7, its own accuracy); repeated poles (1/(s+1)^3, 1/(s^2+1)^2,
-1/(s^2.4+1)^2): <= 1e-12 relative.  ZOH responses are exact sums of delayed
-steps, evaluated by FFT convolution (adds ~1e-15 * sum|u| * max|step| of
-rounding).
+Poles are subtracted by clusters (:func:`_clusters`): poles closer than 5 % of
+their distance to the branch cut form one cluster (a multiple pole is a
+cluster of coincident poles; a root finder splits it into a tight cluster).
+Each cluster's principal part is its Laurent (multipole) expansion about the
+centre c, sum_j c_j (s - c)^-j, whose coefficients
+c_j = (1/2 pi i) closed-integral F(s) (s - c)^(j-1) ds come from the
+trapezoidal rule on a circle of radius D/3 (D: distance to every other
+singularity), with 64 and 128 nodes: geometric convergence 3^-M, and F is
+evaluated far from the cluster, where it is well conditioned.  This never
+forms the huge, cancelling residues of nearly equal poles (1e5 at a
+separation of 1e-5), which is what made clustered and repeated poles fail.  The
+expansion is exact for a multiple pole (m terms) and converges like
+(spread / |s - c|)^j for a cluster; coefficients below rounding are dropped.
+Its inverse, sum_j c_j t^(j-1) e^(c t) / (j-1)!, is added back exactly.  A
+cluster is subtracted at the instants with |c| t >= 0.2 (deeper inside the
+contour it is part of what the contour integrates; subtracting it there would
+only cancel).  t = 0 is the initial-value theorem, y(0+) = lim s F(s).
+
+Error estimate (checked for every value): the contour sum with N = 28 and
+with N = 32 nodes (same subtraction), |y_28 - y_32|; plus the bound of the
+Laurent coefficients (difference of the 64- and 128-node circle rules plus
+their rounding level) propagated through t^(j-1) e^(Re c t) / (j-1)!.  Where
+the estimate exceeds TARGET = 1e-12 max(1, |y|) the contour is rescaled
+(sigma = 1.1, 1.21, 0.9, 0.8, 1.35: the nodes move away from a nearby
+singularity) and the best estimate kept; if it still exceeds
+TOLERANCE = 1e-10 max(1, |y|), the response is refused (RunFailed, one line):
+never a number outside its tolerance.  NaN is never returned (an overflow is
+refused); +-inf stands for an unstable response beyond the float range.
+
+Measured accuracy (tests/test_timeresp.py, tests/test_timeresp_hard.py,
+bench/fo_accuracy.py), against independent references: on the uniform grid
+[0, 5] s, dt = 1e-3, the step of 1/(s^a+1), a in {0.3, 0.5, 0.8, 1.2, 1.5,
+1.8}: max abs error <= 5e-14 (Mittag-Leffler series in mpmath); repeated
+poles 1/(s^a+1)^g, a in {1.5, 1.8, 1.9}, g in {2, 3}: <= 1.3e-14 (Prabhakar
+series, 60 digits; before: 2.4e8 off, or refused); clustered poles
+1/((s^1.5+1)(s^1.5+1+e)), e = 1e-3, 1e-4, 1e-5: <= 1.3e-14 (before: 1e-5,
+1.5e-2, 1.05); unstable 1/(s^a-1) with |p| t_max in [1, 1.39]: <= 3e-13
+relative (before: 6.6e-8); the paper's loop H_FO C_FO / (1 + H_FO C_FO) on
+[0, 1.4] s: <= 5e-14 (mpmath de Hoog at 25 digits); 25 random FOPID loops on
+H_FO: <= 2e-14 (mpmath Talbot, 40 digits); a loop with poles at
+-0.04 +- 40.5j to 6 s: agrees with the Bromwich integral by QUADPACK (1e-7,
+its own accuracy).  A dead time exp(-T s) is an exact shift: y(t) = y_0(t - T).
+ZOH responses are exact sums of delayed steps, evaluated by FFT convolution
+(adds ~1e-15 * sum|u| * max|step| of rounding).  docs/fractional.md has the
+whole account.
 """
 
 from __future__ import annotations
