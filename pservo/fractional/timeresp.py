@@ -180,8 +180,9 @@ class _Cluster:
             powers = np.exp(np.multiply.outer(logt, j) - lg)  # t^(j-1)/(j-1)!
             powers[t <= 0, 1:] = 0.0
             growth = np.exp(c.real * t)
-            value = np.real((powers @ self.coeffs) * np.exp(c * t))
-            bound = (powers @ (self.errors + 8 * _EPS * np.abs(self.coeffs))) * growth
+            # (sums, not matrix products: no BLAS threads in this hot path)
+            value = np.real((powers * self.coeffs).sum(axis=1) * np.exp(c * t))
+            bound = (powers * (self.errors + 8 * _EPS * np.abs(self.coeffs))).sum(axis=1) * growth
         if self.paired:
             return 2 * value, 2 * bound
         return value, bound
