@@ -254,7 +254,7 @@ class FOTF:
         if not o.num:
             return self
         if self.delay != o.delay:
-            raise ValueError(f"a sum of terms with different dead times ({self.delay:g} s and {o.delay:g} s) "
+            raise BadInput(f"a sum of terms with different dead times ({self.delay:g} s and {o.delay:g} s) "
                              "is not a transfer function with one delay")
         if self.den == o.den:
             return FOTF(_add(self.num, o.num), self.den, self.delay)
@@ -328,7 +328,7 @@ class FOTF:
         if sign not in (-1, 1):
             raise ValueError(f"feedback sign must be -1 or +1, not {sign!r}")
         if self.delay or h.delay:
-            raise ValueError(
+            raise BadInput(
                 "a feedback loop around a dead time has the characteristic equation D(s) + N(s) exp(-T s), "
                 "not a transfer function of this form"
             )
