@@ -80,7 +80,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.signal import fftconvolve
 
 from pservo.errors import BadInput, RunFailed
 from pservo.fractional.fotf import FOTF, Terms
@@ -473,5 +472,7 @@ def zoh_response(tf: FOTF, u, dt: float) -> np.ndarray:
         raise BadInput("ZOH input samples must be finite")
     if len(u) == 0:
         return np.zeros(0)
+    from scipy.signal import fftconvolve  # (scipy.signal costs a second to import: only here)
+
     g = zoh_pulse_response(tf, len(u), float(dt))
     return fftconvolve(u, g)[: len(u)]
