@@ -1,28 +1,48 @@
 """Model fits of the paper: the step model G(s) and the frequency models H(s), H_FO(s).
 
+The methods, the costs, the uncertainties, the band and the whiteness test are
+described for users in docs/identification.md; in short:
+
 - ``tf3`` (step identification, time domain, output error):
   G(s) = K / ((1 + 2 zeta Tw s + (Tw s)^2) (1 + Tp s)), from the set point to the
   position of the proportional loop. The model is discretised exactly for a
-  held input (zero-order hold, scipy ``cont2discrete``) and its response to the
-  recorded reference is fitted to the recorded position by bounded nonlinear
-  least squares (scipy ``least_squares``, trust-region reflective).
-- ``int`` and ``fo`` (frequency identification): with U_k, Y_k the input and
-  output Fourier coefficients at the non-zero odd harmonics
-  (:mod:`pservo.analysis.dft`), minimise the paper's
-  J = sum_k |Y_k - H(j w_k) zoh(w_k) U_k|^2
-  for H(s) = K / (s (T1 s^2 + T2 s + 1)) and H(s) = K / (s (T1 s^q1 + T2 s^q2 + 1)),
-  orders bounded to ``Q1_BOUNDS`` and ``Q2_BOUNDS``. The start of ``int`` is
-  Levy's linear equation-error estimate (Levy, IRE Trans. Automatic Control
-  4, 1959, 37-43); ``fo`` starts from the ``int`` fit (q1 = 2, q2 = 1) and from
-  a few other orders, keeping the best. zoh(w) is the zero-order-hold factor
-  (the record's input is held between samples; :func:`dft.zoh_factor`).
+  held input (zero-order hold, in closed form from its poles:
+  :func:`tf3_discrete`) and its response to the recorded reference is fitted
+  to the recorded position by bounded nonlinear least squares (scipy
+  ``least_squares``, trust-region reflective).
+- ``int`` and ``fo`` (frequency identification): U_k, Y_k are the input and
+  output Fourier coefficients at the odd harmonics (:mod:`pservo.analysis.dft`),
+  with their noise (co)variances from the period-to-period scatter. Only the
+  band where the measured response Y_k / U_k is above the noise is fitted
+  (:func:`pservo.analysis.dft.noise_band`). The model's prediction of Y_k / U_k
+  is the exact sampled response of H with the held input,
+  G_k = sum_l H(j w_{k,l}) zoh(w_{k,l}) (:func:`dft.sampled_response`), for
+  H(s) = K / (s (T1 s^2 + T2 s + 1)) and H(s) = K / (s (T1 s^q1 + T2 s^q2 + 1)),
+  times exp(-s T) with ``delay``. The fit minimises the noise-weighted cost
+  (the sample maximum-likelihood estimator of Pintelon and Schoukens,
+  *System Identification*, 2nd ed., Wiley 2012, sec. 10.3)
+  chi2 = sum_k 2 |Y_k - G_k U_k|^2 / var(Y_k - G_k U_k),
+  var = var_y + |G|^2 var_u - 2 Re(conj(G) cov_yu) (errors in variables: the
+  loop feeds the sensor noise into u). The paper's
+  J = sum_k |Y_k - G_k U_k|^2 over the band is reported at the optimum. Starts:
+  Levy's linear estimate for ``int`` (Levy, IRE Trans. Automatic Control 4,
+  1959, 37-43); ``fo`` from the ``int`` fit (q1 = 2, q2 = 1) and a few other
+  orders; the delay from the slope of the phase left over by the fit without it.
 
-Uncertainties: one standard deviation from the Jacobian at the optimum,
-cov = s^2 (J^T J)^-1 with s^2 = RSS / (n_obs - n_par) (Gauss-Newton
-linearisation; Seber and Wild, *Nonlinear Regression*, Wiley 1989, sec. 2.1).
-They are as good as the residuals are white; treat them as a scale.
+Uncertainties: one standard deviation from the Jacobian of the normalised
+residuals at the optimum, cov = (J^T J)^-1 scaled by max(1, chi2 / dof)
+(Birge ratio: when the residuals are larger than the noise, model error, the
+covariance grows with them; for tf3, whose residuals have no separate noise
+estimate, this is s^2 (J^T J)^-1 with s^2 = RSS / dof: Seber and Wild,
+*Nonlinear Regression*, Wiley 1989, sec. 2.1). A parameter that ends on its
+bound is reported in ``on_bound`` with no sigma; the others' covariance is that
+of the free parameters.
 
-Fit % is MATLAB's ``compare``: 100 (1 - ||y - yhat|| / ||y - mean(y)||).
+Quality beside fit % (MATLAB's ``compare``: 100 (1 - ||y - yhat|| / ||y - mean(y)||)):
+for int and fo the largest gain (dB) and phase (deg) errors of G_k against the
+measured Y_k / U_k over the band, chi2 / dof, and a Ljung-Box test of the
+normalised residuals across the harmonics; for tf3 a Ljung-Box test of the
+time-domain residual (:func:`ljung_box`).
 
 Guards: a record's analysed samples must be finite and, for a run file, inside
 the rig's range as the run recorded it (BadInput, naming the sample); a fit
@@ -40,9 +60,10 @@ import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import optimize, signal
+from scipy import optimize
 
-from pservo.analysis.dft import Harmonics, odd_harmonics, periodic_response, zoh_factor
+from pservo.analysis.dft import MIN_SNR, Harmonics, frf_relative_sigma, noise_band, odd_harmonics, periodic_response
+from pservo.analysis.dft import alias_grid, sampled_response
 from pservo.errors import BadInput, RunFailed
 from pservo.fractional import FOTF, parse
 
@@ -52,6 +73,14 @@ Q2_BOUNDS = (0.2, 1.2)
 
 METHODS = ("tf3", "int", "fo")
 
+#: Relative floor on the noise of a harmonic (of |Y_k|): a noiseless record is
+#: then fitted by its relative errors instead of dividing by zero.
+NOISE_FLOOR = 1e-9
+
+#: Lags of the Ljung-Box tests: across harmonics (at most) and in time (tf3).
+LB_LAGS_HARMONICS = 10
+LB_LAGS_TIME = 20
+
 
 @dataclass
 class FitResult:
@@ -60,11 +89,13 @@ class FitResult:
     method: str  #: "tf3", "int" or "fo"
     expression: str  #: the model as text in s (parseable by pservo.fractional.parse)
     parameters: dict  #: name -> value
-    uncertainties: dict  #: name -> one standard deviation
-    J: float  #: the minimised cost (m^2): squared position residuals summed over the samples (tf3) or the harmonics (int, fo; amplitudes as in dft)
+    uncertainties: dict  #: name -> one standard deviation (None for a parameter on its bound)
+    J: float  #: the paper's cost (m^2): squared position residuals summed over the samples (tf3) or the fitted harmonics (int, fo; amplitudes as in dft)
     fit_percent: float  #: MATLAB compare fit %, of the simulated response against the record
     n_points: int  #: samples (tf3) or harmonics (int, fo) fitted
     extra: dict = field(default_factory=dict)  #: method details (harmonics, window, ...)
+    on_bound: dict = field(default_factory=dict)  #: name -> the bound a parameter ended on (no sigma)
+    quality: dict = field(default_factory=dict)  #: band, largest errors, chi2, whiteness (see module doc)
 
     @property
     def tf(self) -> FOTF:
@@ -81,19 +112,32 @@ def fit_percent(y: np.ndarray, yhat: np.ndarray) -> float:
     return float(100.0 * (1.0 - np.linalg.norm(y - yhat) / spread))
 
 
+def ljung_box(e: np.ndarray, lags: int) -> dict:
+    """Ljung-Box portmanteau test of whiteness (Ljung and Box, Biometrika 65, 1978, 297-303).
+
+    Q = n (n + 2) sum_{j=1..h} |rho_j|^2 / (n - j), rho_j the sample
+    autocorrelation of ``e`` at lag j. Real e: Q ~ chi2(h) when e is white.
+    Complex (circular) e: 2 Q ~ chi2(2 h), returned as Q (doubled) and dof 2 h.
+    Returns {"lags", "Q", "dof", "p"}: p below 0.05 says not white."""
+    from scipy.special import chdtrc  # the chi2 survival function, without importing scipy.stats (1 s)
+
+    e = np.asarray(e)
+    e = e - e.mean() if np.isrealobj(e) else e
+    n = len(e)
+    h = int(min(lags, max(n // 4, 1)))
+    denom = float(np.sum(np.abs(e) ** 2))
+    if n < 4 or denom == 0.0:
+        return {"lags": h, "Q": math.nan, "dof": h, "p": math.nan}
+    rho = np.array([np.sum(e[:-j] * np.conj(e[j:])) for j in range(1, h + 1)]) / denom
+    q = n * (n + 2) * float(np.sum(np.abs(rho) ** 2 / (n - np.arange(1, h + 1))))
+    dof = h
+    if np.iscomplexobj(e):
+        q, dof = 2 * q, 2 * h
+    return {"lags": h, "Q": q, "dof": dof, "p": float(chdtrc(dof, q))}
+
+
 def _g(x: float) -> str:
     return f"{x:.6g}"
-
-
-def _uncertainties(jac: np.ndarray, residuals: np.ndarray) -> np.ndarray:
-    n_obs, n_par = jac.shape
-    dof = max(n_obs - n_par, 1)
-    s2 = float(residuals @ residuals) / dof
-    try:
-        cov = np.linalg.pinv(jac.T @ jac) * s2
-    except np.linalg.LinAlgError:  # pragma: no cover - pinv rarely fails
-        return np.full(n_par, math.inf)
-    return np.sqrt(np.clip(np.diag(cov), 0.0, None))
 
 
 def _quiet(fn):
@@ -140,11 +184,33 @@ def _check_solution(method: str, sol, x0: np.ndarray) -> None:
 def _check_result(result: FitResult) -> None:
     """RunFailed if J, fit % or any parameter or its sigma is not finite: never written to a model file."""
     values = {"J": result.J, "fit %": result.fit_percent, **result.parameters,
-              **{f"sigma({n})": v for n, v in result.uncertainties.items()}}
-    bad = [f"{name} = {value}" for name, value in values.items() if not math.isfinite(value)]
+              **{f"sigma({n})": v for n, v in result.uncertainties.items() if n not in result.on_bound}}
+    bad = [f"{name} = {value}" for name, value in values.items() if value is None or not math.isfinite(value)]
     if bad:
         raise RunFailed(f"the {result.method} fit failed: {', '.join(bad)} not finite; "
                         "are the record's values physical?")
+
+
+def _on_bound(z: np.ndarray, lower: np.ndarray, upper: np.ndarray, active=None) -> np.ndarray:
+    """-1 / +1 where the optimiser's variable z ended on its lower / upper bound, else 0
+    (scipy's active set, or within 1e-7 of the span: trf stops just inside)."""
+    span = upper - lower
+    out = np.zeros(len(z), dtype=int)
+    out[z <= lower + 1e-7 * span] = -1
+    out[z >= upper - 1e-7 * span] = 1
+    if active is not None:
+        out = np.where(out == 0, np.asarray(active, dtype=int), out)
+    return out
+
+
+def _covariance(jac: np.ndarray, free: np.ndarray, scale: float) -> np.ndarray:
+    """sigma of the free variables from the Jacobian of the residuals (NaN for the others)."""
+    sig = np.full(jac.shape[1], math.nan)
+    if np.any(free):
+        a = jac[:, free]
+        cov = np.linalg.pinv(a.T @ a) * scale
+        sig[free] = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    return sig
 
 
 # ---------------------------------------------------------------------------
@@ -160,11 +226,66 @@ def tf3_expression(K: float, Tw: float, zeta: float, Tp: float) -> str:
     return f"{_g(K)}/((1+{_g(2 * zeta * Tw)}*s+{_g(Tw * Tw)}*s^2)*(1+{_g(Tp)}*s))"
 
 
-def _tf3_response(p: np.ndarray, r: np.ndarray, ts: float, y0: float) -> np.ndarray:
-    K, Tw, zeta, Tp = p
+#: Poles closer than this (relative to the largest) are discretised through the
+#: matrix exponential instead of their residues (which would cancel badly).
+_TF3_POLE_SEPARATION = 1e-3
+
+
+def tf3_discrete(K: float, Tw: float, zeta: float, Tp: float, ts: float) -> tuple[np.ndarray, np.ndarray]:
+    """(b, a): the exact ZOH discretisation of G(s), b = [0, b1, b2, b3], a = [1, a1, a2, a3].
+
+    In closed form from the poles p_i of G (Franklin, Powell and Workman, sec. 6.3):
+    the discrete poles are e^{p_i ts}, so A(z) = prod (z - e^{p_i ts}); the
+    numerator follows from the first three samples of the pulse response,
+    h_n = s(n ts) - s((n - 1) ts), s the step response
+    s(t) = K + sum_i c e^{p_i t} / (p_i prod_{j != i} (p_i - p_j)), c = K / (Tw^2 Tp),
+    by b_j = sum_{i<j} a_i h_{j-i}. Rounding grows as the poles approach each
+    other; closer than 1e-3 of the largest, the Van Loan matrix exponential is
+    used instead. Same result as scipy's cont2discrete to about 1e-12, some 100
+    times faster (the step fit calls it at every evaluation)."""
+    root = np.sqrt(complex(zeta * zeta - 1.0))
+    p = np.array([(-zeta + root) / Tw, (-zeta - root) / Tw, -1.0 / Tp], dtype=complex)
+    d = np.abs(p[:, None] - p[None, :]) + np.eye(3) * np.inf
+    if d.min() < _TF3_POLE_SEPARATION * np.abs(p).max():
+        return _tf3_discrete_expm(K, Tw, zeta, Tp, ts)
+    lam = np.exp(p * ts)
+    a = np.real(np.poly(lam))
+    c = K / (Tw * Tw * Tp)
+    coef = np.array([c / (p[i] * np.prod([p[i] - p[j] for j in range(3) if j != i])) for i in range(3)])
+    n = np.arange(4)
+    step = K + np.real(coef[None, :] * lam[None, :] ** n[:, None]).sum(axis=1)
+    step[0] = 0.0
+    h = np.diff(step)  # h_1, h_2, h_3
+    b = np.array([0.0, h[0], h[1] + a[1] * h[0], h[2] + a[1] * h[1] + a[2] * h[0]])
+    return b, a
+
+
+def _tf3_discrete_expm(K, Tw, zeta, Tp, ts):
+    """The same through the matrix exponential of the augmented system (Van Loan 1978)."""
+    import scipy.linalg
+
     den = np.polymul([Tw * Tw, 2 * zeta * Tw, 1.0], [Tp, 1.0])
-    numd, dend, _ = signal.cont2discrete(([K], den), ts, method="zoh")
-    return y0 + signal.lfilter(np.ravel(numd), dend, r - r[0])
+    den = den / den[0]
+    a_c = np.zeros((3, 3))
+    a_c[0, :] = -den[1:]
+    a_c[1, 0] = a_c[2, 1] = 1.0
+    m = np.zeros((4, 4))
+    m[:3, :3] = a_c * ts
+    m[0, 3] = ts
+    e = scipy.linalg.expm(m)
+    ad, bd = e[:3, :3], e[:3, 3]
+    cvec = np.array([0.0, 0.0, K / (Tw * Tw * Tp)])
+    a = np.poly(ad)
+    b = np.poly(ad - np.outer(bd, cvec)) - a  # SISO, D = 0: C adj(zI - A) B = det(zI - A + BC) - det(zI - A)
+    b[0] = 0.0
+    return b, a
+
+
+def _tf3_response(p: np.ndarray, r: np.ndarray, ts: float, y0: float) -> np.ndarray:
+    from scipy import signal
+
+    b, a = tf3_discrete(*p, ts)
+    return y0 + signal.lfilter(b, a, r - r[0])
 
 
 @_quiet
@@ -201,17 +322,26 @@ def fit_tf3(reference: np.ndarray, position: np.ndarray, ts: float) -> FitResult
     _check_solution("tf3", best, start)  # the polish may stop at once: "moved" counts from the grid start
     p = best.x
     yhat = _tf3_response(p, r, ts, y0)
-    sig = _uncertainties(best.jac, best.fun)
-    K, Tw, zeta, Tp = (float(v) for v in p)
+    bound = _on_bound(p, _TF3_LOWER, _TF3_UPPER, best.active_mask)
+    n_free = int(np.sum(bound == 0))
+    s2 = float(best.fun @ best.fun) / max(len(y) - n_free, 1)
+    sig = _covariance(best.jac, bound == 0, s2)
+    names = TF3_NAMES
+    values = [float(v) for v in p]
+    on_bound = {n: values[i] for i, n in enumerate(names) if bound[i]}
+    lb = ljung_box(best.fun, LB_LAGS_TIME)
     result = FitResult(
         method="tf3",
-        expression=tf3_expression(K, Tw, zeta, Tp),
-        parameters=dict(zip(TF3_NAMES, (K, Tw, zeta, Tp))),
-        uncertainties=dict(zip(TF3_NAMES, (float(v) for v in sig))),
+        expression=tf3_expression(*values),
+        parameters=dict(zip(names, values)),
+        uncertainties={n: (None if n in on_bound else float(sig[i])) for i, n in enumerate(names)},
         J=float(best.fun @ best.fun),
         fit_percent=fit_percent(y, yhat),
         n_points=len(y),
         extra={"yhat": yhat},
+        on_bound=on_bound,
+        quality={"whiteness": {"test": "Ljung-Box of the time-domain residual", **lb},
+                 "rms_residual": math.sqrt(float(best.fun @ best.fun) / len(y))},
     )
     _check_result(result)
     return result
@@ -223,30 +353,54 @@ def fit_tf3(reference: np.ndarray, position: np.ndarray, ts: float) -> FitResult
 
 INT_NAMES = ("K", "T1", "T2")
 FO_NAMES = ("K", "T1", "q1", "T2", "q2")
+DELAY_NAME = "T"
 
 
 def int_response(p, w: np.ndarray) -> np.ndarray:
     """K / (jw (T1 (jw)^2 + T2 jw + 1))."""
-    K, T1, T2 = p
+    K, T1, T2 = p[:3]
     s = 1j * np.asarray(w, dtype=float)
     return K / (s * (T1 * s * s + T2 * s + 1.0))
 
 
 def fo_response(p, w: np.ndarray) -> np.ndarray:
-    """K / (jw (T1 (jw)^q1 + T2 (jw)^q2 + 1)), principal branch (exact)."""
-    K, T1, q1, T2, q2 = p
+    """K / (jw (T1 (jw)^q1 + T2 (jw)^q2 + 1)), principal branch (exact), w > 0."""
+    K, T1, q1, T2, q2 = p[:5]
     w = np.asarray(w, dtype=float)
     jw_q1 = w**q1 * np.exp(0.5j * np.pi * q1)
     jw_q2 = w**q2 * np.exp(0.5j * np.pi * q2)
     return K / (1j * w * (T1 * jw_q1 + T2 * jw_q2 + 1.0))
 
 
-def int_expression(K: float, T1: float, T2: float) -> str:
-    return f"{_g(K)}/(s*({_g(T1)}*s^2+{_g(T2)}*s+1))"
+def model_response(method: str, parameters: dict, w: np.ndarray) -> np.ndarray:
+    """H(jw) of a fitted int or fo model from its parameters (with exp(-jwT) if it has a delay T)."""
+    if method == "int":
+        h = int_response([parameters[n] for n in INT_NAMES], w)
+    elif method == "fo":
+        h = fo_response([parameters[n] for n in FO_NAMES], w)
+    else:
+        raise BadInput(f"no frequency response for a {method} fit")
+    T = parameters.get(DELAY_NAME, 0.0)
+    return h * np.exp(-1j * np.asarray(w, dtype=float) * T) if T else h
 
 
-def fo_expression(K: float, T1: float, q1: float, T2: float, q2: float) -> str:
-    return f"{_g(K)}/(s*({_g(T1)}*s^{_g(q1)}+{_g(T2)}*s^{_g(q2)}+1))"
+def predicted_ratio(result: FitResult, w: np.ndarray) -> np.ndarray:
+    """What the fitted model predicts for the measured Y/U at w: the sampled response
+    with the held input (:func:`dft.sampled_response`)."""
+    ts = result.extra["ts"]
+    return sampled_response(lambda x: model_response(result.method, result.parameters, x), w, ts)
+
+
+def int_expression(K: float, T1: float, T2: float, T: float = 0.0) -> str:
+    return f"{_g(K)}/(s*({_g(T1)}*s^2+{_g(T2)}*s+1))" + _delay_text(T)
+
+
+def fo_expression(K: float, T1: float, q1: float, T2: float, q2: float, T: float = 0.0) -> str:
+    return f"{_g(K)}/(s*({_g(T1)}*s^{_g(q1)}+{_g(T2)}*s^{_g(q2)}+1))" + _delay_text(T)
+
+
+def _delay_text(T: float) -> str:
+    return f"*exp(-{_g(T)}*s)" if T > 0 else ""
 
 
 def _stack(z: np.ndarray) -> np.ndarray:
@@ -265,83 +419,203 @@ def levy_int_start(h: Harmonics) -> np.ndarray:
     return sol
 
 
-def _fit_frequency(method: str, h: Harmonics, ts: float, model, x0s, lower, upper):
-    zoh = zoh_factor(h.w, ts)
-    # Parameters are fitted in log scale (all positive) so that K ~ 1 and T1 ~ 1e-3 are equally conditioned.
-    log_lower, log_upper = np.log(lower), np.log(upper)
+def max_delay(h: Harmonics) -> float:
+    """The largest delay a fit may find (s): a quarter of the period, at most 0.1 s."""
+    return min(0.1, h.period_s / 4)
 
-    def residuals(z):
-        return _stack(h.y - model(np.exp(z), h.w) * zoh * h.u)
 
+class _FrequencyProblem:
+    """The normalised residuals of a model against the fitted band, and the map
+    between the parameters and the optimiser's variables (log scale for the
+    positive ones, so that K ~ 1 and T1 ~ 1e-3 are equally conditioned; the
+    delay in units of the sample time)."""
+
+    def __init__(self, h: Harmonics, ts: float, model, lower, upper, delay: bool):
+        self.h, self.ts, self.model, self.delay = h, ts, model, delay
+        self.lower_p, self.upper_p = np.asarray(lower, float), np.asarray(upper, float)
+        n = len(lower)
+        self.linear = np.zeros(n, dtype=bool)
+        if delay:
+            self.linear[-1] = True
+        self.lower = np.where(self.linear, self.lower_p / ts, np.log(np.where(self.linear, 1.0, self.lower_p)))
+        self.upper = np.where(self.linear, self.upper_p / ts, np.log(np.where(self.linear, 1.0, self.upper_p)))
+        self.floor = (NOISE_FLOOR * np.abs(h.y)) ** 2
+        self.grid = alias_grid(h.w, ts)
+
+    def to_p(self, z):
+        return np.where(self.linear, z * self.ts, np.exp(z))
+
+    def to_z(self, p):
+        p = np.clip(p, self.lower_p, self.upper_p)
+        z = np.where(self.linear, p / self.ts, np.log(np.where(self.linear, 1.0, np.maximum(p, 1e-300))))
+        span = self.upper - self.lower
+        return np.clip(z, self.lower + 1e-6 * span, self.upper - 1e-6 * span)
+
+    def response(self, p, w):
+        h = self.model(p, w)
+        return h * np.exp(-1j * w * p[-1]) if self.delay else h
+
+    def predicted(self, p):
+        return sampled_response(lambda w: self.response(p, w), self.h.w, self.ts, grid=self.grid)
+
+    def normalised(self, p):
+        """sqrt(2) (Y - G U) / sigma: complex, each part of unit variance under the noise model."""
+        g = self.predicted(p)
+        var = self.h.residual_variance(g) + self.floor
+        return np.sqrt(2.0) * (self.h.y - g * self.h.u) / np.sqrt(var)
+
+    def residuals(self, z):
+        return _stack(self.normalised(self.to_p(z)))
+
+
+def _fit_frequency(method: str, prob: _FrequencyProblem, x0s):
     best, start = None, None
     for x0 in x0s:
         if not np.all(np.isfinite(x0)):  # a linear start (Levy) from overflowing data
             continue
-        z0 = np.clip(np.log(np.clip(x0, lower, upper)), log_lower + 1e-9, log_upper - 1e-9)
-        sol = _least_squares(method, residuals, z0, bounds=(log_lower, log_upper), method="trf", max_nfev=2000,
-                             xtol=1e-12, ftol=1e-12, gtol=1e-12)
+        z0 = prob.to_z(np.asarray(x0, dtype=float))
+        sol = _least_squares(method, prob.residuals, z0, bounds=(prob.lower, prob.upper), method="trf",
+                             max_nfev=60, xtol=1e-12, ftol=1e-12, gtol=1e-12)
         if best is None or _cost(sol) < _cost(best):
             best, start = sol, z0
     if best is None:
         raise RunFailed(f"the {method} fit failed: no finite start; are the record's values physical?")
+    if best.status < 1:  # the best start, to convergence (a few steps from each start guard against local minima)
+        best = _least_squares(method, prob.residuals, best.x, bounds=(prob.lower, prob.upper), method="trf",
+                              max_nfev=2000, xtol=1e-12, ftol=1e-12, gtol=1e-12)
     _check_solution(method, best, start)
-    p = np.exp(best.x)
-    # Uncertainties in the natural parameters: d/dp = d/dz / p.
-    sig = _uncertainties(best.jac / p[None, :], best.fun)
-    return p, sig, float(best.fun @ best.fun)
+    return best
 
 
-def _frequency_result(method, names, expression, p, sig, J, h, u_record, y_record, ts) -> FitResult:
-    params = {n: float(v) for n, v in zip(names, p)}
-    model = int_response if method == "int" else fo_response
-    yhat = periodic_response(lambda w: model(p, w), u_record, ts, float(np.mean(y_record)))
+def _frequency_result(method: str, prob: _FrequencyProblem, sol, h_all: Harmonics, band, u_record, y_record,
+                      min_snr: float) -> FitResult:
+    names = (INT_NAMES if method == "int" else FO_NAMES) + ((DELAY_NAME,) if prob.delay else ())
+    p = prob.to_p(sol.x)
+    h, ts = prob.h, prob.ts
+    bound = _on_bound(sol.x, prob.lower, prob.upper, sol.active_mask)
+    free = bound == 0
+    e = prob.normalised(p)
+    chi2 = float(np.sum(np.abs(e) ** 2))
+    dof = max(2 * len(h.k) - int(np.sum(free)), 1)
+    birge = max(1.0, chi2 / dof)
+    sig_z = _covariance(sol.jac, free, birge)
+    # sigma in the natural parameters: dp/dz = p (log scale) or ts (delay)
+    sig = sig_z * np.where(prob.linear, ts, p)
+    values = [float(v) for v in p]
+    on_bound = {n: values[i] for i, n in enumerate(names) if bound[i]}
+    params = dict(zip(names, values))
+    if prob.delay and bound[-1] < 0:
+        params[DELAY_NAME] = on_bound[DELAY_NAME] = 0.0  # on its lower bound: no delay found
+    g = prob.predicted(p)
+    ratio_err = g / h.ratio
+    resid = h.y - g * h.u
+    expression = (int_expression if method == "int" else fo_expression)(*[params[n] for n in names])
+    yhat = periodic_response(lambda w: prob.response(p, w), u_record, ts, float(np.mean(y_record)))
+    quality = {
+        "band_harmonics": (int(h.k[0]), int(h.k[-1])),
+        "band_rad_s": (float(h.w[0]), float(h.w[-1])),
+        "harmonics_measured": int(len(h_all.k)),
+        "min_snr": float(min_snr),
+        "max_gain_error_db": float(np.max(np.abs(20 * np.log10(np.abs(ratio_err))))),
+        "max_phase_error_deg": float(np.max(np.abs(np.degrees(np.angle(ratio_err))))),
+        "chi2": chi2,
+        "dof": dof,
+        "chi2_per_dof": chi2 / dof,
+        "sigma_scale": math.sqrt(birge),
+        "whiteness": {"test": "Ljung-Box of the normalised residuals across the fitted harmonics",
+                      **ljung_box(e / np.sqrt(2.0), LB_LAGS_HARMONICS)},
+    }
     result = FitResult(
         method=method,
         expression=expression,
         parameters=params,
-        uncertainties={n: float(v) for n, v in zip(names, sig)},
-        J=J,
+        uncertainties={n: (None if n in on_bound else float(sig[i])) for i, n in enumerate(names)},
+        J=float(np.sum(np.abs(resid) ** 2)),
         fit_percent=fit_percent(y_record, yhat),
         n_points=len(h.k),
-        extra={"yhat": yhat, "harmonics": h},
+        extra={"yhat": yhat, "harmonics": h, "all_harmonics": h_all, "ts": ts},
+        on_bound=on_bound,
+        quality=quality,
     )
     _check_result(result)
     check_stable(result)
     return result
 
 
+def delay_hint(result: FitResult) -> tuple[float, float]:
+    """(T, sigma_T): the delay that the phase left over by a fit asks for, from a weighted
+    straight line through the origin of arg(Y_k / (G_k U_k)) against w_k over the band
+    (sigma of each phase: the response's relative sigma / sqrt 2; scaled by the line's
+    own chi2 / dof when above 1). A T several sigma above 0 says: fit with a delay."""
+    h = result.extra["harmonics"]
+    dphi = np.unwrap(np.angle(h.ratio / predicted_ratio(result, h.w)))
+    s = frf_relative_sigma(h) / math.sqrt(2.0)
+    s = np.maximum(s, NOISE_FLOOR)
+    wgt = 1.0 / s**2
+    sww = float(np.sum(wgt * h.w**2))
+    T = -float(np.sum(wgt * h.w * dphi)) / sww
+    chi = float(np.sum(wgt * (dphi + h.w * T) ** 2)) / max(len(h.w) - 1, 1)
+    return T, math.sqrt(max(chi, 1.0) / sww)
+
+
+def _band(h: Harmonics, min_snr: float) -> Harmonics:
+    return h.select(noise_band(h, min_snr))
+
+
+_INT_LOWER = np.array([1e-6, 1e-9, 1e-6])
+_INT_UPPER = np.array([1e4, 10.0, 10.0])
+
+
 @_quiet
-def fit_int(h: Harmonics, ts: float, u_record: np.ndarray, y_record: np.ndarray) -> FitResult:
-    """Fit H(s) = K / (s (T1 s^2 + T2 s + 1)) to the harmonics (minimises J).
+def fit_int(h: Harmonics, ts: float, u_record: np.ndarray, y_record: np.ndarray, *, delay: bool = False,
+            min_snr: float = MIN_SNR) -> FitResult:
+    """Fit H(s) = K / (s (T1 s^2 + T2 s + 1)) [exp(-T s)] to the harmonics in the noise band.
 
     ``u_record``, ``y_record``: the analysed whole periods (for the fit %)."""
-    lower = np.array([1e-6, 1e-9, 1e-6])
-    upper = np.array([1e4, 10.0, 10.0])
+    hb = _band(h, min_snr)
     try:
-        start = levy_int_start(h)
+        start = levy_int_start(hb)
     except np.linalg.LinAlgError:  # overflowing data; the fixed start still runs (and is checked)
         start = np.full(3, math.nan)
     x0s = [np.abs(start), np.array([1.0, 1e-3, 0.03])]
-    p, sig, J = _fit_frequency("int", h, ts, int_response, x0s, lower, upper)
-    return _frequency_result("int", INT_NAMES, int_expression(*p), p, sig, J, h, u_record, y_record, ts)
+    prob = _FrequencyProblem(hb, ts, int_response, _INT_LOWER, _INT_UPPER, False)
+    sol = _fit_frequency("int", prob, x0s)
+    result = _frequency_result("int", prob, sol, h, hb, u_record, y_record, min_snr)
+    if not delay:
+        return result
+    T0 = min(max(delay_hint(result)[0], 0.0), max_delay(hb))
+    p0 = np.array([result.parameters[n] for n in INT_NAMES])
+    prob = _FrequencyProblem(hb, ts, int_response, np.r_[_INT_LOWER, 0.0], np.r_[_INT_UPPER, max_delay(hb)], True)
+    x0s = [np.r_[p0, T0], np.r_[p0, 0.5 * T0], np.r_[np.abs(start), T0]]
+    sol = _fit_frequency("int", prob, x0s)
+    return _frequency_result("int", prob, sol, h, hb, u_record, y_record, min_snr)
 
 
 @_quiet
 def fit_fo(
-    h: Harmonics, ts: float, u_record: np.ndarray, y_record: np.ndarray, start: FitResult | None = None
+    h: Harmonics, ts: float, u_record: np.ndarray, y_record: np.ndarray, start: FitResult | None = None, *,
+    delay: bool = False, min_snr: float = MIN_SNR,
 ) -> FitResult:
-    """Fit H(s) = K / (s (T1 s^q1 + T2 s^q2 + 1)), q1 in Q1_BOUNDS, q2 in Q2_BOUNDS (minimises J).
+    """Fit H(s) = K / (s (T1 s^q1 + T2 s^q2 + 1)) [exp(-T s)], q1 in Q1_BOUNDS, q2 in Q2_BOUNDS.
 
-    Starts from the integer fit (``start``, computed if not given) at q1 = 2,
-    q2 = 1 and from a few interior orders; keeps the lowest J."""
+    Starts from the integer fit (``start``, with the same ``delay``; computed if
+    not given) at q1 = 2, q2 = 1 and from a few interior orders; keeps the lowest cost."""
     if start is None:
-        start = fit_int(h, ts, u_record, y_record)
+        start = fit_int(h, ts, u_record, y_record, delay=delay, min_snr=min_snr)
+    hb = _band(h, min_snr)
     K, T1, T2 = (start.parameters[n] for n in INT_NAMES)
-    lower = np.array([1e-6, 1e-9, Q1_BOUNDS[0], 1e-6, Q2_BOUNDS[0]])
-    upper = np.array([1e4, 10.0, Q1_BOUNDS[1], 10.0, Q2_BOUNDS[1]])
-    x0s = [np.array([K, T1, q1, T2, q2]) for q1, q2 in ((1.999, 0.999), (1.7, 0.95), (1.5, 0.9))]
-    p, sig, J = _fit_frequency("fo", h, ts, fo_response, x0s, lower, upper)
-    return _frequency_result("fo", FO_NAMES, fo_expression(*p), p, sig, J, h, u_record, y_record, ts)
+    lower = [1e-6, 1e-9, Q1_BOUNDS[0], 1e-6, Q2_BOUNDS[0]]
+    upper = [1e4, 10.0, Q1_BOUNDS[1], 10.0, Q2_BOUNDS[1]]
+    orders = ((1.999, 0.999), (1.7, 0.95), (1.5, 0.9))
+    if delay:
+        T0 = start.parameters.get(DELAY_NAME, 0.0)
+        lower, upper = lower + [0.0], upper + [max_delay(hb)]
+        x0s = [np.array([K, T1, q1, T2, q2, T]) for q1, q2 in orders for T in {T0, 0.5 * T0}]
+    else:
+        x0s = [np.array([K, T1, q1, T2, q2]) for q1, q2 in orders]
+    prob = _FrequencyProblem(hb, ts, fo_response, lower, upper, delay)
+    sol = _fit_frequency("fo", prob, x0s)
+    return _frequency_result("fo", prob, sol, h, hb, u_record, y_record, min_snr)
 
 
 def check_stable(result: FitResult) -> None:
@@ -353,7 +627,7 @@ def check_stable(result: FitResult) -> None:
     """
     p = result.parameters
     if result.method in ("tf3", "int"):
-        if not all(v > 0 for v in p.values()):
+        if not all(v > 0 for n, v in p.items() if n != DELAY_NAME):
             raise RunFailed(f"the fitted {result.method} model is unstable ({result.expression})")
         return
     n = _fo_unstable_zeros(p["T1"], p["q1"], p["T2"], p["q2"])
@@ -491,12 +765,18 @@ def dft_record(record):
     return h, u[len(u) - n :], y[len(y) - n :], ts
 
 
-def fit_run(record, method: str) -> FitResult:
-    """Fit ``method`` (tf3, int, fo) to a run record (pservo.store.runfile.RunRecord)."""
+def fit_run(record, method: str, *, delay: bool | str = False, min_snr: float = MIN_SNR) -> FitResult:
+    """Fit ``method`` (tf3, int, fo) to a run record (pservo.store.runfile.RunRecord).
+
+    int and fo: ``delay`` True fits a dead time T, "auto" fits one only where the
+    phase asks for it (:func:`delay_hint`: the leftover phase slope is 3 sigma
+    above zero); ``min_snr`` sets the band (:func:`pservo.analysis.dft.noise_band`)."""
     if method not in METHODS:
         raise BadInput(f"unknown model {method!r}: expected one of {', '.join(METHODS)}")
     check_record(record, RUN_KIND[method])
     if method == "tf3":
+        if delay is True:
+            raise BadInput("--delay applies to the frequency models int and fo, not tf3")
         i0, i1 = _window(record)
         check_signals(record, ("reference", "position"), i0, i1)
         sig = record.signals
@@ -505,9 +785,16 @@ def fit_run(record, method: str) -> FitResult:
                             position=sig["position"][i0:i1])
         return result
     h, u, y, ts = dft_record(record)
-    result = fit_int(h, ts, u, y)
+    if delay == "auto":
+        result = fit_int(h, ts, u, y, min_snr=min_snr)
+        T, sT = delay_hint(result)
+        delay = T > 3 * sT
+        if delay:
+            result = fit_int(h, ts, u, y, delay=True, min_snr=min_snr)
+    else:
+        result = fit_int(h, ts, u, y, delay=bool(delay), min_snr=min_snr)
     if method == "fo":
-        result = fit_fo(h, ts, u, y, start=result)
+        result = fit_fo(h, ts, u, y, start=result, delay=bool(delay), min_snr=min_snr)
     result.extra.update(u=u, y=y, ts=ts)
     return result
 
@@ -523,14 +810,30 @@ def to_model(result: FitResult, source: str):
         "fo": "fractional-order model from frequency identification (valve -> position)",
     }[result.method]
     parameters = {name: float(v) for name, v in result.parameters.items()}
-    parameters.update({f"{name}_sigma": float(v) for name, v in result.uncertainties.items()})
+    parameters.update({f"{name}_sigma": float(v) for name, v in result.uncertainties.items() if v is not None})
     fit = {"source": str(source), "method": result.method, "J": float(result.J),
            "fit_percent": float(result.fit_percent), "points": int(result.n_points)}
+    if result.on_bound:  # the value is the bound itself; such a parameter has no sigma
+        fit["on_bound"] = {name: float(v) for name, v in result.on_bound.items()}
+    q = result.quality
     if "harmonics" in result.extra:
         h = result.extra["harmonics"]
         fit["harmonics"] = [int(k) for k in h.k]
         fit["period_s"] = float(h.period_s)
         fit["periods"] = int(h.n_periods)
+        fit["band_rad_s"] = [float(v) for v in q["band_rad_s"]]
+        fit["band_rule"] = (f"harmonics from the first up to the last whose measured Y/U has a relative sigma "
+                            f"below 1/{q['min_snr']:g} (of {q['harmonics_measured']} measured)")
+        fit["cost"] = "chi2: noise-weighted (sample maximum likelihood); J: the paper's unweighted cost"
+        fit["chi2"] = float(q["chi2"])
+        fit["chi2_per_dof"] = float(q["chi2_per_dof"])
+        fit["sigma_scale"] = float(q["sigma_scale"])
+        fit["max_gain_error_db"] = float(q["max_gain_error_db"])
+        fit["max_phase_error_deg"] = float(q["max_phase_error_deg"])
+    if "whiteness" in q:
+        wt = q["whiteness"]
+        fit["whiteness"] = {"test": wt["test"], "lags": int(wt["lags"]), "Q": float(wt["Q"]),
+                            "dof": int(wt["dof"]), "p": float(wt["p"])}
     return Model(
         tf=parse(result.expression),
         expression=result.expression,
@@ -542,7 +845,7 @@ def to_model(result: FitResult, source: str):
     )
 
 
-def fit_run_file(run_path, method: str, out_path=None):
+def fit_run_file(run_path, method: str, out_path=None, *, delay: bool = False, min_snr: float = MIN_SNR):
     """Read a run file, fit, write the model file (only once the fit succeeded).
 
     Returns (result, model file path). Default output: ``<run>-<method>.toml``
@@ -554,7 +857,7 @@ def fit_run_file(run_path, method: str, out_path=None):
 
     run_path = Path(run_path)
     record = open_run(run_path)
-    result = fit_run(record, method)
+    result = fit_run(record, method, delay=delay, min_snr=min_snr)
     out = Path(out_path) if out_path is not None else run_path.with_name(f"{run_path.stem}-{method}.toml")
     save_model_file(out, to_model(result, run_path.name))
     return result, out
