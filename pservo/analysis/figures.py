@@ -162,7 +162,7 @@ def report_figures(paths, out_dir, fits: dict | None = None) -> list[Path]:
     ``fits``: run path -> fit results already made (pservo.analysis.fit.fit_run),
     used instead of fitting again. Identification runs that cannot be fitted
     (interrupted, too short) are skipped."""
-    from pservo.analysis.fit import fit_run, fo_response, int_response
+    from pservo.analysis.fit import fit_run
     from pservo.errors import PservoError
     from pservo.store.runfile import open_run
 
@@ -189,15 +189,14 @@ def report_figures(paths, out_dir, fits: dict | None = None) -> list[Path]:
             written.append(step_fit_figure(e["t"], e["reference"], e["position"], e["yhat"], res.fit_percent,
                                            res.expression, out_dir / f"{stem}-step-fit.png"))
         elif record.kind == "identify-dft":
+            from pservo.analysis.modelplots import dft_bode_figure
+
             done = {f.method: f for f in (fits or {}).get(Path(p), [])}
-            try:
-                fi = done.get("int") or fit_run(record, "int")
-                fo = done.get("fo") or fit_run(record, "fo")
+            try:  # a delay where the phase asks for one (fit.fit_run)
+                fi = done.get("int") or fit_run(record, "int", delay="auto")
+                fo = done.get("fo") or fit_run(record, "fo", delay="auto")
             except PservoError:
                 continue
-            pi = [fi.parameters[k] for k in ("K", "T1", "T2")]
-            pf = [fo.parameters[k] for k in ("K", "T1", "q1", "T2", "q2")]
-            models = {f"int: {fi.expression}": lambda w, p=pi: int_response(p, w),
-                      f"fo: {fo.expression}": lambda w, p=pf: fo_response(p, w)}
-            written.append(bode_figure(fi.extra["harmonics"], models, out_dir / f"{stem}-bode.png"))
+            written.append(dft_bode_figure({"int": fi, "fo": fo}, out_dir / f"{stem}-bode.png",
+                                           title=f"{Path(p).name}: valve -> position", make_folder=True))
     return written

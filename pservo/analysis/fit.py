@@ -146,11 +146,24 @@ def _quiet(fn):
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
-        with np.errstate(all="ignore"), warnings.catch_warnings():
+        with np.errstate(all="ignore"), warnings.catch_warnings(), _one_blas_thread():
             warnings.simplefilter("ignore", RuntimeWarning)
             return fn(*args, **kwargs)
 
     return wrapper
+
+
+def _one_blas_thread():
+    """One BLAS thread while fitting: the optimiser's products with a tall Jacobian
+    (19 500 x 4 for a step record) are split across threads by OpenBLAS, which on a
+    shared, loaded machine costs about 10 times what it saves (issue 12)."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover - a declared dependency
+        import contextlib
+
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
 
 
 def _cost(sol) -> float:
@@ -226,58 +239,51 @@ def tf3_expression(K: float, Tw: float, zeta: float, Tp: float) -> str:
     return f"{_g(K)}/((1+{_g(2 * zeta * Tw)}*s+{_g(Tw * Tw)}*s^2)*(1+{_g(Tp)}*s))"
 
 
-#: Poles closer than this (relative to the largest) are discretised through the
-#: matrix exponential instead of their residues (which would cancel badly).
-_TF3_POLE_SEPARATION = 1e-3
+def _expm_small(m: np.ndarray) -> np.ndarray:
+    """e^m of a small matrix: scaling and squaring of a degree-14 Taylor polynomial
+    (Moler and Van Loan, SIAM Review 45, 2003, method 3). After scaling, ||m||_1 <= 0.25,
+    where the truncation is below 0.25^15 / 15! ~ 1e-21: exact to rounding. Plain numpy,
+    faster than scipy.linalg.expm on a 4 x 4 matrix."""
+    norm = float(np.abs(m).sum(axis=0).max())
+    sq = max(0, int(math.ceil(math.log2(norm / 0.25)))) if norm > 0.25 else 0
+    x = m / 2.0**sq
+    out = np.eye(len(m))
+    term = np.eye(len(m))
+    for k in range(1, 15):
+        term = term @ x / k
+        out = out + term
+    for _ in range(sq):
+        out = out @ out
+    return out
 
 
 def tf3_discrete(K: float, Tw: float, zeta: float, Tp: float, ts: float) -> tuple[np.ndarray, np.ndarray]:
     """(b, a): the exact ZOH discretisation of G(s), b = [0, b1, b2, b3], a = [1, a1, a2, a3].
 
-    In closed form from the poles p_i of G (Franklin, Powell and Workman, sec. 6.3):
-    the discrete poles are e^{p_i ts}, so A(z) = prod (z - e^{p_i ts}); the
-    numerator follows from the first three samples of the pulse response,
-    h_n = s(n ts) - s((n - 1) ts), s the step response
-    s(t) = K + sum_i c e^{p_i t} / (p_i prod_{j != i} (p_i - p_j)), c = K / (Tw^2 Tp),
-    by b_j = sum_{i<j} a_i h_{j-i}. Rounding grows as the poles approach each
-    other; closer than 1e-3 of the largest, the Van Loan matrix exponential is
-    used instead. Same result as scipy's cont2discrete to about 1e-12, some 100
-    times faster (the step fit calls it at every evaluation)."""
+    The discrete poles are e^{p_i ts}, p_i the poles of G, so A(z) = prod (z - e^{p_i ts})
+    in closed form. The numerator follows from the first three samples of the
+    pulse response, h_n = C Ad^{n-1} Gamma, by b_j = sum_{i<j} a_i h_{j-i}; Ad and
+    Gamma = int_0^ts e^{A t} dt B come from one exponential of the augmented matrix
+    [[A, B], [0, 0]] ts (Van Loan, IEEE TAC 23, 1978, 395-404) of a balanced
+    realisation (states y, Tw y', and the first-order lag: entries of order
+    1/Tw and 1/Tp, not the companion form's 1/(Tw^2 Tp)). Equals scipy's
+    cont2discrete to about 1e-12 relative (tests/test_fit.py), some 100 times
+    faster: the step fit calls it at every evaluation (before: 7 s per fit)."""
     root = np.sqrt(complex(zeta * zeta - 1.0))
-    p = np.array([(-zeta + root) / Tw, (-zeta - root) / Tw, -1.0 / Tp], dtype=complex)
-    d = np.abs(p[:, None] - p[None, :]) + np.eye(3) * np.inf
-    if d.min() < _TF3_POLE_SEPARATION * np.abs(p).max():
-        return _tf3_discrete_expm(K, Tw, zeta, Tp, ts)
-    lam = np.exp(p * ts)
-    a = np.real(np.poly(lam))
-    c = K / (Tw * Tw * Tp)
-    coef = np.array([c / (p[i] * np.prod([p[i] - p[j] for j in range(3) if j != i])) for i in range(3)])
-    n = np.arange(4)
-    step = K + np.real(coef[None, :] * lam[None, :] ** n[:, None]).sum(axis=1)
-    step[0] = 0.0
-    h = np.diff(step)  # h_1, h_2, h_3
-    b = np.array([0.0, h[0], h[1] + a[1] * h[0], h[2] + a[1] * h[1] + a[2] * h[0]])
-    return b, a
-
-
-def _tf3_discrete_expm(K, Tw, zeta, Tp, ts):
-    """The same through the matrix exponential of the augmented system (Van Loan 1978)."""
-    import scipy.linalg
-
-    den = np.polymul([Tw * Tw, 2 * zeta * Tw, 1.0], [Tp, 1.0])
-    den = den / den[0]
-    a_c = np.zeros((3, 3))
-    a_c[0, :] = -den[1:]
-    a_c[1, 0] = a_c[2, 1] = 1.0
+    poles = np.array([(-zeta + root) / Tw, (-zeta - root) / Tw, -1.0 / Tp], dtype=complex)
+    a = np.real(np.poly(np.exp(poles * ts)))
+    # x = (y, Tw y', v): Tp v' = u - v; Tw^2 y'' + 2 zeta Tw y' + y = K v
     m = np.zeros((4, 4))
-    m[:3, :3] = a_c * ts
-    m[0, 3] = ts
-    e = scipy.linalg.expm(m)
-    ad, bd = e[:3, :3], e[:3, 3]
-    cvec = np.array([0.0, 0.0, K / (Tw * Tw * Tp)])
-    a = np.poly(ad)
-    b = np.poly(ad - np.outer(bd, cvec)) - a  # SISO, D = 0: C adj(zI - A) B = det(zI - A + BC) - det(zI - A)
-    b[0] = 0.0
+    m[0, 1] = 1.0 / Tw
+    m[1, 0], m[1, 1], m[1, 2] = -1.0 / Tw, -2.0 * zeta / Tw, K / Tw
+    m[2, 2], m[2, 3] = -1.0 / Tp, 1.0 / Tp
+    e = _expm_small(m * ts)
+    ad, gamma = e[:3, :3], e[:3, 3]
+    h1 = gamma[0]
+    g2 = ad @ gamma
+    h2 = g2[0]
+    h3 = (ad @ g2)[0]
+    b = np.array([0.0, h1, h2 + a[1] * h1, h3 + a[1] * h2 + a[2] * h1])
     return b, a
 
 

@@ -28,25 +28,59 @@ def _g(x, digits=4) -> str:
 @click.argument("run", type=click.Path(exists=True, dir_okay=False, path_type=Path))
 @click.option("--model", "method", type=click.Choice(["tf3", "int", "fo"]), required=True,
               help="tf3: G(s) from a step run; int, fo: H(s), H_FO(s) from a DFT run.")
+@click.option("--delay", is_flag=True, help="int, fo: also fit a dead time T, H(s) exp(-T s).")
+@click.option("--min-snr", type=click.FloatRange(1.0, None), default=10.0, show_default=True,
+              help="int, fo: fit the harmonics up to the first whose Y/U has a relative sigma above 1/MIN_SNR.")
 @click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path),
               help="Model file to write (default: <run>-<model>.toml beside the run).")
 @click.pass_obj
-def fit_cmd(app: AppContext, run, method, output):
-    """Fit a model to an identification run; write a model file, print fit % and J."""
-    from pservo.analysis.fit import fit_run_file
+def fit_cmd(app: AppContext, run, method, delay, min_snr, output):
+    """Fit a model to an identification run; write a model file, print the parameters
+    with their sigmas, fit %, J and how far the model is from the record."""
+    from pservo.analysis.fit import delay_hint, fit_run_file
 
-    result, path = fit_run_file(run, method, output)
+    if method == "tf3" and delay:
+        raise BadInput("--delay applies to the frequency models int and fo, not tf3")
+    result, path = fit_run_file(run, method, output, delay=delay, min_snr=min_snr)
+    q = result.quality
     table = Table(title=f"{method} fit of {run.name}: {result.expression}", header_style="bold")
     table.add_column("parameter")
     table.add_column("value", justify="right")
     table.add_column("+- 1 sigma", justify="right")
     for name, value in result.parameters.items():
-        table.add_row(name, _g(value, 5), _g(result.uncertainties.get(name), 2))
+        if name in result.on_bound:
+            table.add_row(name, _g(value, 5), "on its bound")
+        else:
+            table.add_row(name, _g(value, 5), _g(result.uncertainties.get(name), 2))
     table.add_row("J", _g(result.J, 4), "")
     table.add_row("fit %", f"{result.fit_percent:.2f}", "")
-    points = "samples" if method == "tf3" else "harmonics"
-    table.caption = f"{result.n_points} {points}; model file {path}"
+    if "max_gain_error_db" in q:
+        table.add_row("largest gain error (dB)", f"{q['max_gain_error_db']:.3g}", "")
+        table.add_row("largest phase error (deg)", f"{q['max_phase_error_deg']:.3g}", "")
+        table.add_row("chi2 / dof (1: residuals at the noise)", f"{q['chi2_per_dof']:.3g}", "")
+    wt = q.get("whiteness")
+    if wt:
+        verdict = "white" if wt["p"] >= 0.05 else "NOT white"
+        table.add_row("whiteness p (Ljung-Box)", f"{wt['p']:.2g} ({verdict})", "")
+    if method == "tf3":
+        table.caption = (f"{result.n_points} samples; whiteness: {wt['test']}, {wt['lags']} lags; "
+                         f"model file {path}")
+    else:
+        lo, hi = q["band_rad_s"]
+        k0, k1 = q["band_harmonics"]
+        table.caption = (f"fitted band {lo:.4g}..{hi:.4g} rad/s: {result.n_points} of {q['harmonics_measured']} "
+                         f"harmonics (k = {k0}..{k1}, Y/U above the noise by {q['min_snr']:g}); errors over the band; "
+                         f"sigmas x {q['sigma_scale']:.3g} for chi2/dof; whiteness: {wt['test']}, {wt['lags']} lags; "
+                         f"model file {path}")
     app.out.print(table)
+    for name, value in result.on_bound.items():
+        app.err.print(f"[yellow]note:[/] {name} = {value:g} is on its bound: it has no sigma, and the fit is the "
+                      "best on the bound, not a free optimum")
+    if method != "tf3" and not delay:
+        T, sT = delay_hint(result)
+        if T > 3 * sT:
+            app.err.print(f"[yellow]note:[/] the phase asks for a dead time of about {T * 1e3:.3g} ms "
+                          f"(+- {sT * 1e3:.2g}); fit it with --delay")
 
 
 @click.command("tune")
