@@ -334,6 +334,8 @@ def fit_tf3(reference: np.ndarray, position: np.ndarray, ts: float) -> FitResult
     sig = _covariance(best.jac, bound == 0, s2)
     names = TF3_NAMES
     values = [float(v) for v in p]
+    for i in np.flatnonzero(bound):
+        values[i] = float(_TF3_LOWER[i] if bound[i] < 0 else _TF3_UPPER[i])
     on_bound = {n: values[i] for i, n in enumerate(names) if bound[i]}
     lb = ljung_box(best.fun, LB_LAGS_TIME)
     result = FitResult(
@@ -508,10 +510,10 @@ def _frequency_result(method: str, prob: _FrequencyProblem, sol, h_all: Harmonic
     # sigma in the natural parameters: dp/dz = p (log scale) or ts (delay)
     sig = sig_z * np.where(prob.linear, ts, p)
     values = [float(v) for v in p]
+    for i in np.flatnonzero(bound):  # the bound itself, not exp(log(bound)) rounded
+        values[i] = float(prob.lower_p[i] if bound[i] < 0 else prob.upper_p[i])
     on_bound = {n: values[i] for i, n in enumerate(names) if bound[i]}
     params = dict(zip(names, values))
-    if prob.delay and bound[-1] < 0:
-        params[DELAY_NAME] = on_bound[DELAY_NAME] = 0.0  # on its lower bound: no delay found
     g = prob.predicted(p)
     ratio_err = g / h.ratio
     resid = h.y - g * h.u
@@ -539,7 +541,7 @@ def _frequency_result(method: str, prob: _FrequencyProblem, sol, h_all: Harmonic
         J=float(np.sum(np.abs(resid) ** 2)),
         fit_percent=fit_percent(y_record, yhat),
         n_points=len(h.k),
-        extra={"yhat": yhat, "harmonics": h, "all_harmonics": h_all, "ts": ts},
+        extra={"yhat": yhat, "harmonics": h, "all_harmonics": h_all, "ts": ts, "u": u_record, "y": y_record},
         on_bound=on_bound,
         quality=quality,
     )
@@ -548,20 +550,37 @@ def _frequency_result(method: str, prob: _FrequencyProblem, sol, h_all: Harmonic
     return result
 
 
-def delay_hint(result: FitResult) -> tuple[float, float]:
-    """(T, sigma_T): the delay that the phase left over by a fit asks for, from a weighted
-    straight line through the origin of arg(Y_k / (G_k U_k)) against w_k over the band
-    (sigma of each phase: the response's relative sigma / sqrt 2; scaled by the line's
-    own chi2 / dof when above 1). A T several sigma above 0 says: fit with a delay."""
+def delay_phase_slope(result: FitResult) -> tuple[float, float]:
+    """(T, sigma_T): a weighted straight line through the origin of the phase left over
+    by a fit, -arg(Y_k / (G_k U_k)) / w_k over the band (each phase's sigma: the
+    response's relative sigma / sqrt 2; scaled by the line's chi2 / dof when above 1).
+    A start for the delay fit; it underestimates T when the fit without a delay has
+    bent its lags to follow part of the phase (then see :func:`delay_asked`)."""
     h = result.extra["harmonics"]
     dphi = np.unwrap(np.angle(h.ratio / predicted_ratio(result, h.w)))
-    s = frf_relative_sigma(h) / math.sqrt(2.0)
-    s = np.maximum(s, NOISE_FLOOR)
+    s = np.maximum(frf_relative_sigma(h) / math.sqrt(2.0), NOISE_FLOOR)
     wgt = 1.0 / s**2
     sww = float(np.sum(wgt * h.w**2))
     T = -float(np.sum(wgt * h.w * dphi)) / sww
     chi = float(np.sum(wgt * (dphi + h.w * T) ** 2)) / max(len(h.w) - 1, 1)
     return T, math.sqrt(max(chi, 1.0) / sww)
+
+
+def delay_asked(result: FitResult, min_snr: float = MIN_SNR) -> tuple[bool, FitResult]:
+    """Does the phase ask for a dead time? Fits the int model with a delay to the same
+    harmonics and band; yes when its T is off its bound, more than 3 sigma above 0, and
+    lowers chi2 by more than 9 (a likelihood-ratio test of one parameter at about 3
+    sigma). Returns (asked, the int fit with the delay)."""
+    e = result.extra
+    with_delay = fit_int(e["all_harmonics"], e["ts"], e["u"], e["y"], delay=True, min_snr=min_snr)
+    T = with_delay.parameters[DELAY_NAME]
+    sT = with_delay.uncertainties[DELAY_NAME]
+    plain_chi2 = result.quality["chi2"] if result.method == "int" else math.inf
+    if result.method != "int":
+        plain_chi2 = fit_int(e["all_harmonics"], e["ts"], e["u"], e["y"], min_snr=min_snr).quality["chi2"]
+    asked = (DELAY_NAME not in with_delay.on_bound and sT is not None and T > 3 * sT
+             and plain_chi2 - with_delay.quality["chi2"] > 9.0)
+    return asked, with_delay
 
 
 def _band(h: Harmonics, min_snr: float) -> Harmonics:
@@ -589,7 +608,7 @@ def fit_int(h: Harmonics, ts: float, u_record: np.ndarray, y_record: np.ndarray,
     result = _frequency_result("int", prob, sol, h, hb, u_record, y_record, min_snr)
     if not delay:
         return result
-    T0 = min(max(delay_hint(result)[0], 0.0), max_delay(hb))
+    T0 = min(max(delay_phase_slope(result)[0], 0.0), max_delay(hb))
     p0 = np.array([result.parameters[n] for n in INT_NAMES])
     prob = _FrequencyProblem(hb, ts, int_response, np.r_[_INT_LOWER, 0.0], np.r_[_INT_UPPER, max_delay(hb)], True)
     x0s = [np.r_[p0, T0], np.r_[p0, 0.5 * T0], np.r_[np.abs(start), T0]]
@@ -775,8 +794,7 @@ def fit_run(record, method: str, *, delay: bool | str = False, min_snr: float = 
     """Fit ``method`` (tf3, int, fo) to a run record (pservo.store.runfile.RunRecord).
 
     int and fo: ``delay`` True fits a dead time T, "auto" fits one only where the
-    phase asks for it (:func:`delay_hint`: the leftover phase slope is 3 sigma
-    above zero); ``min_snr`` sets the band (:func:`pservo.analysis.dft.noise_band`)."""
+    phase asks for it (:func:`delay_asked`); ``min_snr`` sets the band (:func:`pservo.analysis.dft.noise_band`)."""
     if method not in METHODS:
         raise BadInput(f"unknown model {method!r}: expected one of {', '.join(METHODS)}")
     check_record(record, RUN_KIND[method])
@@ -791,14 +809,13 @@ def fit_run(record, method: str, *, delay: bool | str = False, min_snr: float = 
                             position=sig["position"][i0:i1])
         return result
     h, u, y, ts = dft_record(record)
+    result = fit_int(h, ts, u, y, delay=delay is True, min_snr=min_snr)
+    result.extra.update(u=u, y=y, ts=ts)
     if delay == "auto":
-        result = fit_int(h, ts, u, y, min_snr=min_snr)
-        T, sT = delay_hint(result)
-        delay = T > 3 * sT
+        delay, with_delay = delay_asked(result, min_snr)
         if delay:
-            result = fit_int(h, ts, u, y, delay=True, min_snr=min_snr)
-    else:
-        result = fit_int(h, ts, u, y, delay=bool(delay), min_snr=min_snr)
+            result = with_delay
+            result.extra.update(u=u, y=y, ts=ts)
     if method == "fo":
         result = fit_fo(h, ts, u, y, start=result, delay=bool(delay), min_snr=min_snr)
     result.extra.update(u=u, y=y, ts=ts)

@@ -37,7 +37,7 @@ def _g(x, digits=4) -> str:
 def fit_cmd(app: AppContext, run, method, delay, min_snr, output):
     """Fit a model to an identification run; write a model file, print the parameters
     with their sigmas, fit %, J and how far the model is from the record."""
-    from pservo.analysis.fit import delay_hint, fit_run_file
+    from pservo.analysis.fit import delay_asked, fit_run_file
 
     if method == "tf3" and delay:
         raise BadInput("--delay applies to the frequency models int and fo, not tf3")
@@ -77,10 +77,12 @@ def fit_cmd(app: AppContext, run, method, delay, min_snr, output):
         app.err.print(f"[yellow]note:[/] {name} = {value:g} is on its bound: it has no sigma, and the fit is the "
                       "best on the bound, not a free optimum")
     if method != "tf3" and not delay:
-        T, sT = delay_hint(result)
-        if T > 3 * sT:
-            app.err.print(f"[yellow]note:[/] the phase asks for a dead time of about {T * 1e3:.3g} ms "
-                          f"(+- {sT * 1e3:.2g}); fit it with --delay")
+        asked, with_delay = delay_asked(result, min_snr)
+        if asked:
+            T, sT = with_delay.parameters["T"], with_delay.uncertainties["T"]
+            app.err.print(f"[yellow]note:[/] the phase asks for a dead time: the int model with one finds "
+                          f"T = {T * 1e3:.3g} +- {sT * 1e3:.2g} ms (chi2/dof {with_delay.quality['chi2_per_dof']:.3g} "
+                          f"instead of {q['chi2_per_dof']:.3g}); fit it with --delay")
 
 
 @click.command("tune")
