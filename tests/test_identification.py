@@ -319,3 +319,37 @@ def test_ljung_box_rejects_at_its_nominal_rate_on_white_noise_and_always_on_ar1(
     assert 0.035 < np.mean(np.array(cplx) < 0.05) < 0.08
     e = signal.lfilter([1.0], [1.0, -0.7], rng.normal(size=64))
     assert ljung_box(e, 10)["p"] < 1e-4
+
+
+# ---------------------------------------------------------------------------
+# the CLI and the model file
+# ---------------------------------------------------------------------------
+
+
+def test_cli_fit_prints_the_quality_and_writes_band_bounds_and_delay(noiseless_fo_run, tmp_path):
+    import shutil
+
+    from click.testing import CliRunner
+
+    from pservo.cli.main import cli
+    from pservo.store.modelfile import load_model_file
+
+    run = shutil.copy(noiseless_fo_run, tmp_path / "dft.h5")
+    out, png = tmp_path / "fo.toml", tmp_path / "fo.png"
+    res = CliRunner().invoke(cli, ["fit", str(run), "--model", "fo", "--delay", "-o", str(out), "--plot", str(png)])
+    assert res.exit_code == 0, res.output
+    for text in ("largest gain error (dB)", "largest phase error (deg)", "whiteness p (Ljung-Box)", "fitted band",
+                 "chi2 / dof"):
+        assert text in res.output, text
+    model = load_model_file(out)
+    fit = model.fit
+    assert fit["band_rad_s"][0] == pytest.approx(2 * np.pi) and fit["band_rad_s"][1] <= 2 * np.pi * 125 + 1e-9
+    assert fit["points"] == len(fit["harmonics"])
+    assert {"Q", "dof", "p", "test", "lags"} <= set(fit["whiteness"])
+    assert fit["max_gain_error_db"] >= 0 and fit["max_phase_error_deg"] >= 0
+    # no delay in this record: T ends on its lower bound 0, recorded as such, with no sigma
+    if "T" in fit.get("on_bound", {}):
+        assert model.parameters["T"] == 0.0 and "T_sigma" not in model.parameters
+    assert png.stat().st_size > 10_000
+    bad = CliRunner().invoke(cli, ["fit", str(run), "--model", "tf3", "--delay"])
+    assert bad.exit_code == 2 and bad.output.count("\n") == 1 and "--delay applies" in bad.output

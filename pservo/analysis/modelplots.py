@@ -82,11 +82,12 @@ def dft_bode_figure(fits, path, title: str = "", make_folder: bool = False) -> P
     +-2 sigma bar (from the scatter between periods), the fitted band shaded, the
     harmonics outside it hollow (at the noise: not fitted), and each fitted model's
     prediction of Y/U (the sampled response with the held input, delay included).
+    The measured phase is unwrapped from harmonic to harmonic, on the branch of
+    the first model at the fundamental.
 
     ``fits``: label -> FitResult of int or fo fits of the same record
-    (pservo.analysis.fit); the first one's harmonics and band are drawn. The
-    measured phase is drawn on the branch (multiple of 360 deg) nearest to the
-    first model's phase, so that noise above the band does not run the axis off."""
+    (pservo.analysis.fit); the first one's harmonics and band are drawn
+    (``make_folder``: create the folder of ``path``, as ``report --figures`` does)."""
     from pservo.analysis.dft import frf_relative_sigma
     from pservo.analysis.fit import predicted_ratio
 
@@ -109,8 +110,8 @@ def dft_bode_figure(fits, path, title: str = "", make_folder: bool = False) -> P
     curves = {label: predicted_ratio(res, w) for label, res in fits.items()}
     ref_phase = np.degrees(np.unwrap(np.angle(next(iter(curves.values())))))
     mag = 20 * np.log10(np.abs(ratio))
-    phase = np.degrees(np.angle(ratio))
-    phase += 360.0 * np.round((np.interp(np.log(w_meas), np.log(w), ref_phase) - phase) / 360.0)
+    phase = np.degrees(np.unwrap(np.angle(ratio)))  # each harmonic on the branch nearest the one below
+    phase += 360.0 * np.round((np.interp(np.log(w_meas[0]), np.log(w), ref_phase) - phase[0]) / 360.0)
     up = 20 * np.log10(1 + 2 * s)
     down = -20 * np.log10(np.clip(1 - 2 * s, 1e-3, None))  # the bar below, capped at 60 dB
     dphi = np.degrees(np.minimum(2 * s, np.pi))

@@ -33,14 +33,18 @@ def _g(x, digits=4) -> str:
               help="int, fo: fit the harmonics up to the first whose Y/U has a relative sigma above 1/MIN_SNR.")
 @click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path),
               help="Model file to write (default: <run>-<model>.toml beside the run).")
+@click.option("--plot", type=click.Path(dir_okay=False, path_type=Path),
+              help="int, fo: Bode figure (PNG) of the harmonics with their +-2 sigma, the band and the model.")
 @click.pass_obj
-def fit_cmd(app: AppContext, run, method, delay, min_snr, output):
+def fit_cmd(app: AppContext, run, method, delay, min_snr, output, plot):
     """Fit a model to an identification run; write a model file, print the parameters
     with their sigmas, fit %, J and how far the model is from the record."""
     from pservo.analysis.fit import delay_asked, fit_run_file
 
-    if method == "tf3" and delay:
-        raise BadInput("--delay applies to the frequency models int and fo, not tf3")
+    if method == "tf3" and (delay or plot):
+        raise BadInput(f"{'--delay' if delay else '--plot'} applies to the frequency models int and fo, not tf3")
+    if plot is not None and plot.suffix.lower() != ".png":
+        raise BadInput(f"plot file must end in .png, not {plot.name!r}")
     result, path = fit_run_file(run, method, output, delay=delay, min_snr=min_snr)
     q = result.quality
     table = Table(title=f"{method} fit of {run.name}: {result.expression}", header_style="bold")
@@ -73,6 +77,11 @@ def fit_cmd(app: AppContext, run, method, delay, min_snr, output):
                          f"sigmas x {q['sigma_scale']:.3g} for chi2/dof; whiteness: {wt['test']}, {wt['lags']} lags; "
                          f"model file {path}")
     app.out.print(table)
+    if plot is not None:
+        from pservo.analysis.modelplots import dft_bode_figure
+
+        dft_bode_figure({method: result}, plot, title=f"{run.name}: valve -> position")
+        app.err.print(f"figure {plain(plot)}")
     for name, value in result.on_bound.items():
         app.err.print(f"[yellow]note:[/] {name} = {value:g} is on its bound: it has no sigma, and the fit is the "
                       "best on the bound, not a free optimum")
