@@ -353,3 +353,19 @@ def test_cli_fit_prints_the_quality_and_writes_band_bounds_and_delay(noiseless_f
     assert png.stat().st_size > 10_000
     bad = CliRunner().invoke(cli, ["fit", str(run), "--model", "tf3", "--delay"])
     assert bad.exit_code == 2 and bad.output.count("\n") == 1 and "--delay applies" in bad.output
+
+
+@pytest.mark.parametrize("method", ["int", "fo"])
+def test_a_fractional_sample_delay_is_identified_through_the_model_device(method, tmp_path):
+    """The real acquisition path on a known model with a dead time of 4.5 samples
+    (fo-core's model device: modified z-transform / exact pulse response) and sensor
+    noise: every parameter, T included, within 3 of its reported sigmas."""
+    from pservo.store.runfile import open_run
+
+    truth = dict(H_INT if method == "int" else H_FO, T=0.0045)
+    text = ("2.325/(s*(0.000725*s^2+0.02704*s+1))" if method == "int" else H_FO_TEXT) + "*exp(-0.0045*s)"
+    res = fit_run(open_run(_model_run(tmp_path, text, noise=3e-6, seed=4)), method, delay=True)
+    for name, true in truth.items():
+        assert abs(res.parameters[name] - true) < 3 * res.uncertainties[name], name
+    assert res.uncertainties["T"] < 2e-5
+    assert res.quality["chi2_per_dof"] < 2.0
