@@ -188,10 +188,27 @@ def test_noiseless_fo_recovery_is_within_the_reported_uncertainty(noiseless_fo_r
     assert res.quality["chi2_per_dof"] < 3
 
 
-def test_noisy_fo_recovery_is_within_the_reported_uncertainty(tmp_path):
+@pytest.fixture(scope="module")
+def noisy_fo_run(tmp_path_factory):
+    return _model_run(tmp_path_factory.mktemp("noisy"), H_FO_TEXT, noise=3e-6, seed=8)
+
+
+def test_the_papers_unweighted_J_has_sandwich_sigmas_that_cover_the_truth(noisy_fo_run):
     from pservo.store.runfile import open_run
 
-    res = fit_run(open_run(_model_run(tmp_path, H_FO_TEXT, noise=3e-6, seed=8)), "fo")
+    paper = fit_run(open_run(noisy_fo_run), "fo", weighting="paper")
+    noise = fit_run(open_run(noisy_fo_run), "fo")
+    for name, true in H_FO.items():
+        assert abs(paper.parameters[name] - true) < 3 * paper.uncertainties[name], name
+        # the maximum-likelihood cost is the more precise estimator
+        assert noise.uncertainties[name] < paper.uncertainties[name], name
+    assert paper.quality["weighting"] == "paper" and to_model(paper, "x").fit["weighting"] == "paper"
+
+
+def test_noisy_fo_recovery_is_within_the_reported_uncertainty(noisy_fo_run):
+    from pservo.store.runfile import open_run
+
+    res = fit_run(open_run(noisy_fo_run), "fo")
     for name, true in H_FO.items():
         assert abs(res.parameters[name] - true) < 3 * res.uncertainties[name], name
     q = res.quality

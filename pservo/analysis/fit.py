@@ -77,6 +77,10 @@ METHODS = ("tf3", "int", "fo")
 #: then fitted by its relative errors instead of dividing by zero.
 NOISE_FLOOR = 1e-9
 
+#: Costs of the frequency fits: "noise" minimises chi2 (each harmonic weighted by its
+#: noise); "paper" minimises the paper's J (unweighted: the first harmonics dominate).
+WEIGHTINGS = ("noise", "paper")
+
 #: Lags of the Ljung-Box tests: across harmonics (at most) and in time (tf3).
 LB_LAGS_HARMONICS = 10
 LB_LAGS_TIME = 20
@@ -438,8 +442,10 @@ class _FrequencyProblem:
     positive ones, so that K ~ 1 and T1 ~ 1e-3 are equally conditioned; the
     delay in units of the sample time)."""
 
-    def __init__(self, h: Harmonics, ts: float, model, lower, upper, delay: bool):
-        self.h, self.ts, self.model, self.delay = h, ts, model, delay
+    def __init__(self, h: Harmonics, ts: float, model, lower, upper, delay: bool, weighting: str = "noise"):
+        if weighting not in WEIGHTINGS:
+            raise BadInput(f"unknown weighting {weighting!r}: expected one of {', '.join(WEIGHTINGS)}")
+        self.h, self.ts, self.model, self.delay, self.weighting = h, ts, model, delay, weighting
         self.lower_p, self.upper_p = np.asarray(lower, float), np.asarray(upper, float)
         n = len(lower)
         self.linear = np.zeros(n, dtype=bool)
@@ -473,7 +479,10 @@ class _FrequencyProblem:
         return np.sqrt(2.0) * (self.h.y - g * self.h.u) / np.sqrt(var)
 
     def residuals(self, z):
-        return _stack(self.normalised(self.to_p(z)))
+        p = self.to_p(z)
+        if self.weighting == "paper":
+            return _stack(self.h.y - self.predicted(p) * self.h.u)
+        return _stack(self.normalised(p))
 
 
 def _fit_frequency(method: str, prob: _FrequencyProblem, x0s):
@@ -506,7 +515,17 @@ def _frequency_result(method: str, prob: _FrequencyProblem, sol, h_all: Harmonic
     chi2 = float(np.sum(np.abs(e) ** 2))
     dof = max(2 * len(h.k) - int(np.sum(free)), 1)
     birge = max(1.0, chi2 / dof)
-    sig_z = _covariance(sol.jac, free, birge)
+    if prob.weighting == "paper":  # sandwich: unweighted least squares, the noise of each harmonic
+        g0 = prob.predicted(p)
+        var = np.tile((h.residual_variance(g0) + prob.floor) / 2.0, 2)
+        sig_z = np.full(len(p), math.nan)
+        if np.any(free):
+            a = sol.jac[:, free]
+            m = np.linalg.pinv(a.T @ a)
+            cov = m @ (a.T * var) @ a @ m * birge
+            sig_z[free] = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    else:
+        sig_z = _covariance(sol.jac, free, birge)
     # sigma in the natural parameters: dp/dz = p (log scale) or ts (delay)
     sig = sig_z * np.where(prob.linear, ts, p)
     values = [float(v) for v in p]
@@ -530,6 +549,7 @@ def _frequency_result(method: str, prob: _FrequencyProblem, sol, h_all: Harmonic
         "dof": dof,
         "chi2_per_dof": chi2 / dof,
         "sigma_scale": math.sqrt(birge),
+        "weighting": prob.weighting,
         "whiteness": {"test": "Ljung-Box of the normalised residuals across the fitted harmonics",
                       **ljung_box(e / np.sqrt(2.0), LB_LAGS_HARMONICS)},
     }
@@ -575,8 +595,8 @@ def delay_asked(result: FitResult, min_snr: float = MIN_SNR) -> tuple[bool, FitR
     with_delay = fit_int(e["all_harmonics"], e["ts"], e["u"], e["y"], delay=True, min_snr=min_snr)
     T = with_delay.parameters[DELAY_NAME]
     sT = with_delay.uncertainties[DELAY_NAME]
-    plain_chi2 = result.quality["chi2"] if result.method == "int" else math.inf
-    if result.method != "int":
+    plain_chi2 = result.quality["chi2"]
+    if result.method != "int" or result.quality.get("weighting") != "noise":
         plain_chi2 = fit_int(e["all_harmonics"], e["ts"], e["u"], e["y"], min_snr=min_snr).quality["chi2"]
     asked = (DELAY_NAME not in with_delay.on_bound and sT is not None and T > 3 * sT
              and plain_chi2 - with_delay.quality["chi2"] > 9.0)
@@ -593,7 +613,7 @@ _INT_UPPER = np.array([1e4, 10.0, 10.0])
 
 @_quiet
 def fit_int(h: Harmonics, ts: float, u_record: np.ndarray, y_record: np.ndarray, *, delay: bool = False,
-            min_snr: float = MIN_SNR) -> FitResult:
+            min_snr: float = MIN_SNR, weighting: str = "noise") -> FitResult:
     """Fit H(s) = K / (s (T1 s^2 + T2 s + 1)) [exp(-T s)] to the harmonics in the noise band.
 
     ``u_record``, ``y_record``: the analysed whole periods (for the fit %)."""
@@ -603,14 +623,15 @@ def fit_int(h: Harmonics, ts: float, u_record: np.ndarray, y_record: np.ndarray,
     except np.linalg.LinAlgError:  # overflowing data; the fixed start still runs (and is checked)
         start = np.full(3, math.nan)
     x0s = [np.abs(start), np.array([1.0, 1e-3, 0.03])]
-    prob = _FrequencyProblem(hb, ts, int_response, _INT_LOWER, _INT_UPPER, False)
+    prob = _FrequencyProblem(hb, ts, int_response, _INT_LOWER, _INT_UPPER, False, weighting)
     sol = _fit_frequency("int", prob, x0s)
     result = _frequency_result("int", prob, sol, h, hb, u_record, y_record, min_snr)
     if not delay:
         return result
     T0 = min(max(delay_phase_slope(result)[0], 0.0), max_delay(hb))
     p0 = np.array([result.parameters[n] for n in INT_NAMES])
-    prob = _FrequencyProblem(hb, ts, int_response, np.r_[_INT_LOWER, 0.0], np.r_[_INT_UPPER, max_delay(hb)], True)
+    prob = _FrequencyProblem(hb, ts, int_response, np.r_[_INT_LOWER, 0.0], np.r_[_INT_UPPER, max_delay(hb)], True,
+                             weighting)
     x0s = [np.r_[p0, T0], np.r_[p0, 0.5 * T0], np.r_[np.abs(start), T0]]
     sol = _fit_frequency("int", prob, x0s)
     return _frequency_result("int", prob, sol, h, hb, u_record, y_record, min_snr)
@@ -619,14 +640,14 @@ def fit_int(h: Harmonics, ts: float, u_record: np.ndarray, y_record: np.ndarray,
 @_quiet
 def fit_fo(
     h: Harmonics, ts: float, u_record: np.ndarray, y_record: np.ndarray, start: FitResult | None = None, *,
-    delay: bool = False, min_snr: float = MIN_SNR,
+    delay: bool = False, min_snr: float = MIN_SNR, weighting: str = "noise",
 ) -> FitResult:
     """Fit H(s) = K / (s (T1 s^q1 + T2 s^q2 + 1)) [exp(-T s)], q1 in Q1_BOUNDS, q2 in Q2_BOUNDS.
 
     Starts from the integer fit (``start``, with the same ``delay``; computed if
     not given) at q1 = 2, q2 = 1 and from a few interior orders; keeps the lowest cost."""
     if start is None:
-        start = fit_int(h, ts, u_record, y_record, delay=delay, min_snr=min_snr)
+        start = fit_int(h, ts, u_record, y_record, delay=delay, min_snr=min_snr, weighting=weighting)
     hb = _band(h, min_snr)
     K, T1, T2 = (start.parameters[n] for n in INT_NAMES)
     lower = [1e-6, 1e-9, Q1_BOUNDS[0], 1e-6, Q2_BOUNDS[0]]
@@ -638,7 +659,7 @@ def fit_fo(
         x0s = [np.array([K, T1, q1, T2, q2, T]) for q1, q2 in orders for T in {T0, 0.5 * T0}]
     else:
         x0s = [np.array([K, T1, q1, T2, q2]) for q1, q2 in orders]
-    prob = _FrequencyProblem(hb, ts, fo_response, lower, upper, delay)
+    prob = _FrequencyProblem(hb, ts, fo_response, lower, upper, delay, weighting)
     sol = _fit_frequency("fo", prob, x0s)
     return _frequency_result("fo", prob, sol, h, hb, u_record, y_record, min_snr)
 
@@ -790,7 +811,8 @@ def dft_record(record):
     return h, u[len(u) - n :], y[len(y) - n :], ts
 
 
-def fit_run(record, method: str, *, delay: bool | str = False, min_snr: float = MIN_SNR) -> FitResult:
+def fit_run(record, method: str, *, delay: bool | str = False, min_snr: float = MIN_SNR,
+            weighting: str = "noise") -> FitResult:
     """Fit ``method`` (tf3, int, fo) to a run record (pservo.store.runfile.RunRecord).
 
     int and fo: ``delay`` True fits a dead time T, "auto" fits one only where the
@@ -809,7 +831,7 @@ def fit_run(record, method: str, *, delay: bool | str = False, min_snr: float = 
                             position=sig["position"][i0:i1])
         return result
     h, u, y, ts = dft_record(record)
-    result = fit_int(h, ts, u, y, delay=delay is True, min_snr=min_snr)
+    result = fit_int(h, ts, u, y, delay=delay is True, min_snr=min_snr, weighting=weighting)
     result.extra.update(u=u, y=y, ts=ts)
     if delay == "auto":
         delay, with_delay = delay_asked(result, min_snr)
@@ -817,7 +839,7 @@ def fit_run(record, method: str, *, delay: bool | str = False, min_snr: float = 
             result = with_delay
             result.extra.update(u=u, y=y, ts=ts)
     if method == "fo":
-        result = fit_fo(h, ts, u, y, start=result, delay=bool(delay), min_snr=min_snr)
+        result = fit_fo(h, ts, u, y, start=result, delay=bool(delay), min_snr=min_snr, weighting=weighting)
     result.extra.update(u=u, y=y, ts=ts)
     return result
 
@@ -847,7 +869,9 @@ def to_model(result: FitResult, source: str):
         fit["band_rad_s"] = [float(v) for v in q["band_rad_s"]]
         fit["band_rule"] = (f"harmonics from the first up to the last whose measured Y/U has a relative sigma "
                             f"below 1/{q['min_snr']:g} (of {q['harmonics_measured']} measured)")
-        fit["cost"] = "chi2: noise-weighted (sample maximum likelihood); J: the paper's unweighted cost"
+        fit["weighting"] = q["weighting"]
+        fit["cost"] = ("minimised: chi2, noise-weighted (sample maximum likelihood)" if q["weighting"] == "noise" else
+                       "minimised: the paper's J (unweighted); sigmas from the harmonics' noise (sandwich)")
         fit["chi2"] = float(q["chi2"])
         fit["chi2_per_dof"] = float(q["chi2_per_dof"])
         fit["sigma_scale"] = float(q["sigma_scale"])
@@ -868,7 +892,8 @@ def to_model(result: FitResult, source: str):
     )
 
 
-def fit_run_file(run_path, method: str, out_path=None, *, delay: bool = False, min_snr: float = MIN_SNR):
+def fit_run_file(run_path, method: str, out_path=None, *, delay: bool = False, min_snr: float = MIN_SNR,
+                 weighting: str = "noise"):
     """Read a run file, fit, write the model file (only once the fit succeeded).
 
     Returns (result, model file path). Default output: ``<run>-<method>.toml``
@@ -880,7 +905,7 @@ def fit_run_file(run_path, method: str, out_path=None, *, delay: bool = False, m
 
     run_path = Path(run_path)
     record = open_run(run_path)
-    result = fit_run(record, method, delay=delay, min_snr=min_snr)
+    result = fit_run(record, method, delay=delay, min_snr=min_snr, weighting=weighting)
     out = Path(out_path) if out_path is not None else run_path.with_name(f"{run_path.stem}-{method}.toml")
     save_model_file(out, to_model(result, run_path.name))
     return result, out

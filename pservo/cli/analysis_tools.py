@@ -31,12 +31,14 @@ def _g(x, digits=4) -> str:
 @click.option("--delay", is_flag=True, help="int, fo: also fit a dead time T, H(s) exp(-T s).")
 @click.option("--min-snr", type=click.FloatRange(1.0, None), default=10.0, show_default=True,
               help="int, fo: fit the harmonics up to the first whose Y/U has a relative sigma above 1/MIN_SNR.")
+@click.option("--weighting", type=click.Choice(["noise", "paper"]), default="noise", show_default=True,
+              help="int, fo: minimise the noise-weighted chi2, or the paper's unweighted J.")
 @click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path),
               help="Model file to write (default: <run>-<model>.toml beside the run).")
 @click.option("--plot", type=click.Path(dir_okay=False, path_type=Path),
               help="int, fo: Bode figure (PNG) of the harmonics with their +-2 sigma, the band and the model.")
 @click.pass_obj
-def fit_cmd(app: AppContext, run, method, delay, min_snr, output, plot):
+def fit_cmd(app: AppContext, run, method, delay, min_snr, weighting, output, plot):
     """Fit a model to an identification run; write a model file, print the parameters
     with their sigmas, fit %, J and how far the model is from the record."""
     from pservo.analysis.fit import delay_asked, fit_run_file
@@ -45,7 +47,7 @@ def fit_cmd(app: AppContext, run, method, delay, min_snr, output, plot):
         raise BadInput(f"{'--delay' if delay else '--plot'} applies to the frequency models int and fo, not tf3")
     if plot is not None and plot.suffix.lower() != ".png":
         raise BadInput(f"plot file must end in .png, not {plot.name!r}")
-    result, path = fit_run_file(run, method, output, delay=delay, min_snr=min_snr)
+    result, path = fit_run_file(run, method, output, delay=delay, min_snr=min_snr, weighting=weighting)
     q = result.quality
     table = Table(title=f"{method} fit of {run.name}: {result.expression}", header_style="bold")
     table.add_column("parameter")

@@ -117,7 +117,9 @@ def run_demo(
         stage(stages[3])
         for method, run in (("tf3", r_step), ("int", r_dft), ("fo", r_dft)):
             try:
-                fit = fit_run(open_run(run.path), method)
+                # the paper's J (its first harmonics, where the loop crosses over, dominate): the
+                # tuner's plant; a noise-weighted fit without a dead time bends to the band's top
+                fit = fit_run(open_run(run.path), method, **({} if method == "tf3" else {"weighting": "paper"}))
             except (RunFailed, ValueError) as exc:
                 result.failed.append((f"fit {method}", str(exc)))
                 continue
