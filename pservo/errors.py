@@ -26,3 +26,11 @@ class DeviceError(PservoError):
     """A device could not be opened or stopped answering: exit 1."""
 
     exit_code = 1
+
+
+class PservoNote(UserWarning):
+    """Something the user should know that is not an error (a slow step taken, a
+    fallback used). The library warns (``warnings.warn``); the CLI prints
+    ``pservo: note: ...`` on stderr and the command goes on."""
+
+    hint: str = ""  #: what the user can do about it (the CLI adds it after the message)

@@ -8,6 +8,7 @@ from __future__ import annotations
 import re
 import sys
 import traceback
+import warnings
 from pathlib import Path
 
 import click
@@ -15,7 +16,7 @@ import click
 from pservo import __version__
 from pservo.cli.context import AppContext
 from pservo.cli.main import EXIT_INTERRUPTED
-from pservo.errors import PservoError
+from pservo.errors import PservoError, PservoNote
 
 
 class _Group(click.Group):
@@ -45,7 +46,10 @@ class _Group(click.Group):
 
     def invoke(self, ctx: click.Context):
         try:
-            return super().invoke(ctx)
+            with warnings.catch_warnings():  # the library's notes (PservoNote) as one line on stderr
+                warnings.simplefilter("always", PservoNote)
+                warnings.showwarning = _note_printer(ctx, warnings.showwarning)
+                return super().invoke(ctx)
         except (click.exceptions.Exit, click.exceptions.Abort, click.ClickException):
             raise
         except PservoError as exc:
@@ -62,6 +66,22 @@ def one_line(message: str) -> str:
     text = " ".join(str(message).split())
     # click 8.2: "Missing option '--ref'. Choose from: sine, step, ..." -> "... (choose from sine, step, ...)"
     return re.sub(r"\. Choose from: (.*?)\.?$", r" (choose from \1)", text)
+
+
+def _note_printer(ctx: click.Context, fallback):
+    """A ``warnings.showwarning`` that prints PservoNote as ``pservo: note: ...``
+    (with its hint; nothing under -q) and leaves other warnings to ``fallback``."""
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        if not issubclass(category, PservoNote):
+            return fallback(message, category, filename, lineno, file, line)
+        app = ctx.find_object(AppContext)
+        if app is not None and app.verbosity < 0:
+            return
+        hint = getattr(message, "hint", "")
+        click.echo(f"pservo: note: {one_line(message)}" + (f" ({one_line(hint)})" if hint else ""), err=True)
+
+    return show
 
 
 def _fail(message: str, code: int, ctx: click.Context) -> None:

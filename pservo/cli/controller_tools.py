@@ -1,11 +1,18 @@
-"""Controller tools: ``pservo export-controller FILE --format c [-o DIR] [--precision double|float]``.
+"""Controller tools.
 
-Writes the real-time controller as dependency-free C99 (``NAME.h``, ``NAME.c``)
+``pservo design CONTROLLER [--ts S] -o FILE``: designs the controller's
+discrete realisation once and writes the controller file with it as its
+``[realisation]`` table (docs/controllers.md); prints the path on stdout and a
+one-line summary on stderr. Loading that file later designs nothing.
+
+``pservo export-controller FILE --format c [-o DIR] [--precision double|float]``:
+writes the real-time controller as dependency-free C99 (``NAME.h``, ``NAME.c``)
 and prints the two paths on stdout, a one-line summary on stderr.
 """
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import click
@@ -43,4 +50,36 @@ def export_controller(app: AppContext, controller: str, fmt: str, out_dir: Path,
         app.out.print(str(path))
 
 
-COMMANDS: list = [export_controller]
+@click.command("design")
+@click.argument("controller", metavar="CONTROLLER")
+@click.option("--ts", type=click.FloatRange(1e-5, 0.1), metavar="SECONDS",
+              help="Sample time (s); default the file's (1 ms). Written into FILE.")
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), required=True,
+              help="Controller file to write (may be CONTROLLER itself: rewritten in place, comments kept).")
+@click.pass_obj
+def design_cmd(app: AppContext, controller: str, ts, output: Path):
+    """Design a controller's discrete realisation once and store it in a controller file.
+
+    CONTROLLER is pid, fopid, pid-study, fopid-study, a controller file or a
+    sum of k*s^a. FILE gets the controller's parameters (a file's text as it
+    is) and a [realisation] table: the coefficients of every operator, the
+    loop trim, the errors against C(jw) on the band, the sample time and the
+    hash of what they were designed from. Loading FILE runs these
+    coefficients without designing anything.
+    """
+    from pservo.controllers import design_controller_file
+
+    refuse_directory(controller, "a controller file or expression")
+    ctrl, seconds = design_controller_file(controller, output, ts=ts)
+    real = ctrl.realisation
+    trim = (f", loop trim {20 * math.log10(real.gain_trim):+.3f} dB (matched to {plain(real.loop_match.plant)})"
+            if real.loop_match is not None else "")
+    app.err.print(
+        f"{plain(ctrl.ideal_tf())} at ts = {ctrl.ts:g} s: {real.states} states in {len(real.operators)} operator(s)"
+        f"{trim}; {real.max_mag_db:.3f} dB / {real.max_phase_deg:.2f} deg from C(jw) on "
+        f"{real.band[0]:g}..{real.band[1]:g} rad/s; designed in {seconds:.1f} s; {real.hash[:19]}"
+    )
+    app.out.print(str(output))
+
+
+COMMANDS: list = [design_cmd, export_controller]

@@ -38,30 +38,89 @@ def controller_from_params(params: ControllerParams) -> SumOfPowersController:
     return SumOfPowersController(params)
 
 
-def resolve_controller_params(spec: str, ts: float | None = None) -> ControllerParams:
-    """The parameters behind a command-line SPEC (see :func:`load_controller`)."""
+def _resolve(spec: str, ts: float | None) -> tuple[ControllerParams, dict | None, str]:
+    """(parameters, the file's [realisation] table or None, what to call it in messages)."""
     from pservo.fractional import parse
     from pservo.paths import calibration
+    from pservo.store.modelfile import read_toml
 
     if not isinstance(spec, str) or not spec.strip():
         raise BadInput("controller must be pid, fopid, a controller file or an expression such as \"4\"")
     text = spec.strip()
-    if text in SHIPPED_CONTROLLERS:
-        params = load_controller_params(calibration(SHIPPED_CONTROLLERS[text]))
-    elif text.endswith(".toml") or Path(text).is_file():
-        params = load_controller_params(Path(text))
+    stored = None
+    if text in SHIPPED_CONTROLLERS or text.endswith(".toml") or Path(text).is_file():
+        path = calibration(SHIPPED_CONTROLLERS[text]) if text in SHIPPED_CONTROLLERS else Path(text)
+        where = f"controller file {path}"
+        data = read_toml(path, "controller")
+        params = ControllerParams.from_dict(data, where)
+        stored = data.get("realisation")
+        where = f"controller {text}" if text in SHIPPED_CONTROLLERS else where
     else:
         params = params_from_terms(parse(text), text=text)
+        where = f"controller {text}"
     if ts is not None:
         params = params.replace(ts=float(ts))
     params.check()
-    return params
+    return params, stored, where
 
 
-def load_controller(spec: str, ts: float | None = None) -> SumOfPowersController:
+def resolve_controller_params(spec: str, ts: float | None = None) -> ControllerParams:
+    """The parameters behind a command-line SPEC (see :func:`load_controller`)."""
+    return _resolve(spec, ts)[0]
+
+
+def load_controller(spec: str, ts: float | None = None, cache: bool = True) -> SumOfPowersController:
     """A controller from ``pid``, ``fopid``, a controller file or an expression; ``ts`` (s)
-    overrides the file's sample time (default 1e-3 s)."""
-    return controller_from_params(resolve_controller_params(spec, ts))
+    overrides the file's sample time (default 1e-3 s).
+
+    The controller runs the file's stored realisation (its ``[realisation]``
+    table) when that matches the parameters: nothing is designed. Otherwise
+    the per-user cache's (``cache``), else it is designed now and cached; a
+    :class:`~pservo.controllers.realisation.RealisationNote` warning says so
+    when that design optimised or a stored one was stale
+    (:mod:`pservo.controllers.realisation`). ``controller.realisation.source``
+    is "stored", "cached" or "designed"."""
+    from pservo.controllers.realisation import realise
+
+    params, stored, where = _resolve(spec, ts)
+    return SumOfPowersController(params, realise(params, stored, where, cache=cache, spec=spec.strip(), ts=ts))
+
+
+def design_controller_file(spec: str, out, ts: float | None = None) -> tuple[SumOfPowersController, float]:
+    """``pservo design``: design SPEC's realisation (at ``ts``, default the file's)
+    and write the controller file ``out`` with it as its ``[realisation]`` table
+    (a file's comments and layout kept; an expression written from its parameters).
+    Returns (the controller, the design's wall time in s)."""
+    import time
+
+    from pservo.controllers.realisation import controller_file_text, design
+    from pservo.paths import calibration
+
+    params, _, _ = _resolve(spec, ts)
+    text = spec.strip()
+    source = None
+    if text in SHIPPED_CONTROLLERS or text.endswith(".toml") or Path(text).is_file():
+        path = calibration(SHIPPED_CONTROLLERS[text]) if text in SHIPPED_CONTROLLERS else Path(text)
+        try:
+            source = path.read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as exc:
+            raise BadInput(f"cannot read controller file {path}: {exc}") from None
+    t0 = time.perf_counter()
+    real = design(params)
+    seconds = time.perf_counter() - t0
+    content = controller_file_text(params, real, source)
+    out = Path(out)
+    tmp = out.with_name(out.name + ".tmp")
+    try:
+        tmp.write_text(content, encoding="utf-8")
+        tmp.replace(out)
+    except OSError as exc:
+        try:
+            tmp.unlink(missing_ok=True)
+        except OSError:
+            pass
+        raise BadInput(f"cannot write controller file {out}: {exc.strerror or exc}") from None
+    return SumOfPowersController(params, real), seconds
 
 
 def save_controller_file(path, controller_or_params) -> None:
@@ -73,7 +132,7 @@ def save_controller_file(path, controller_or_params) -> None:
 
 
 def load_controller_file(path) -> SumOfPowersController:
-    return controller_from_params(load_controller_params(Path(path)))
+    return load_controller(str(path))
 
 
 __all__ = [
@@ -86,6 +145,7 @@ __all__ = [
     "load_controller_file",
     "save_controller_file",
     "controller_from_params",
+    "design_controller_file",
     "resolve_controller_params",
     "params_from_terms",
 ]

@@ -32,8 +32,50 @@ from pservo.errors import BadInput
 from pservo.fractional import FOTF
 
 DEFAULT_TS = 1e-3  #: s
+#: Sample times a controller file may give (s): the runner's range (pservo.protocols.files.TS_RANGE).
+TS_RANGE = (1e-5, 0.1)
+#: Largest magnitude of a gain or of an output limit: beyond it the numbers are a typo,
+#: and products with them overflow in the design.
+MAX_MAGNITUDE = 1e12
+#: Most samples a loop redesign simulates (its recursion is O(n^2)).
+MAX_SAMPLES = 20000
 DEFAULT_U_MIN = -5.0  #: V relative to centre (valve 0 V)
 DEFAULT_U_MAX = 5.0  #: V relative to centre (valve 10 V)
+
+def parse_plant(text: str):
+    """The plant of a loop redesign: a strictly proper transfer function (BadInput otherwise)."""
+    from pservo.fractional import parse
+
+    try:
+        plant = parse(text)
+    except BadInput as exc:
+        raise BadInput(f"implementation loop_plant {text!r}: {exc}") from None
+    if not plant.is_strictly_proper:
+        raise BadInput(f"implementation loop_plant {text!r} must be strictly proper (a plant, not a controller)")
+    return plant
+
+
+def check_number(what: str, value, low: float | None = None, high: float | None = None,
+                 low_open: bool = False, high_open: bool = False) -> float:
+    """``value`` as a float if it is a finite real number in the stated range
+    (closed unless ``*_open``), else BadInput naming ``what`` and the range."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise BadInput(f"{what} must be a finite number, got {value!r}")
+    x = float(value)
+    below = low is not None and (x <= low if low_open else x < low)
+    above = high is not None and (x >= high if high_open else x > high)
+    if below or above:
+        lo = "" if low is None else ("(" if low_open else "[") + f"{low:g}"
+        hi = "" if high is None else f"{high:g}" + (")" if high_open else "]")
+        if low is None:
+            rng = f"{'<' if high_open else '<='} {high:g}"
+        elif high is None:
+            rng = f"{'>' if low_open else '>='} {low:g}"
+        else:
+            rng = f"in {lo}, {hi}"
+        raise BadInput(f"{what} must be {rng}, got {x:g}")
+    return x
+
 
 #: [implementation] keys that are real numbers.
 FLOAT_KEYS = (
@@ -82,9 +124,7 @@ class Implementation:
                 f"unknown implementation method {self.method!r} for a {kind} controller (known: {', '.join(allowed)})"
             )
         for name in FLOAT_KEYS:
-            value = getattr(self, name)
-            if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
-                raise BadInput(f"implementation {name} must be a finite number, got {value!r}")
+            check_number(f"implementation {name}", getattr(self, name), -MAX_MAGNITUDE, MAX_MAGNITUDE)
         if self.tolerance_db < 0 or self.tolerance_deg < 0:
             raise BadInput("implementation tolerances must be >= 0 (0: always use order states)")
         if not isinstance(self.loop_plant, str):
@@ -94,8 +134,6 @@ class Implementation:
                 raise BadInput(f"implementation loop_tolerance_db must be >= 0, got {self.loop_tolerance_db}")
             if self.loop_t_end <= 0:
                 raise BadInput(f"implementation loop_t_end must be > 0 s, got {self.loop_t_end}")
-            from pservo.controllers.redesign import MAX_SAMPLES, parse_plant
-
             parse_plant(self.loop_plant)
             if self.loop_t_end / ts + 1 > MAX_SAMPLES:
                 raise BadInput(
@@ -173,12 +211,13 @@ class ControllerParams:
     def check(self) -> None:
         if self.type not in TYPES:
             raise BadInput(f"unknown controller type {self.type!r} (known: pid, fopid, terms)")
-        for name in ("kp", "ki", "kd", "lam", "mu", "ts", "u_min", "u_max"):
-            value = getattr(self, name)
-            if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
-                raise BadInput(f"controller {name} must be a finite number, got {value!r}")
-        if self.ts <= 0:
+        for name in ("kp", "ki", "kd", "lam", "mu"):
+            check_number(f"controller {name}", getattr(self, name), -MAX_MAGNITUDE, MAX_MAGNITUDE)
+        for name in ("u_min", "u_max"):  # any finite limits (the loop redesign runs with +-1e300: none)
+            check_number(f"controller {name}", getattr(self, name))
+        if isinstance(self.ts, (int, float)) and not isinstance(self.ts, bool) and self.ts <= 0:
             raise BadInput(f"sample time ts must be positive, got {self.ts} s")
+        check_number("controller sample time ts (s)", self.ts, *TS_RANGE)
         if self.type == "fopid":
             for name in ("lam", "mu"):
                 value = getattr(self, name)
@@ -188,6 +227,7 @@ class ControllerParams:
             for k, a in self.terms:
                 if not (math.isfinite(k) and math.isfinite(a)):
                     raise BadInput(f"controller term {k}*s^{a} is not finite")
+                check_number(f"controller term {k}*s^{a}: the gain", k, -MAX_MAGNITUDE, MAX_MAGNITUDE)
                 if a != 0 and not 0 < abs(a) < 2:
                     raise BadInput(f"controller term {k}*s^{a}: order {abs(a)} is outside (0, 2)")
         if not self.u_min < self.u_max:
@@ -222,7 +262,8 @@ class ControllerParams:
         """From a parsed controller file; BadInput naming the file and key on any problem."""
         if not isinstance(data, dict):
             raise BadInput(f"{source}: not a table of keys")
-        known = {"type", "description", "kp", "ki", "kd", "lam", "mu", "terms", "ts", "u_min", "u_max", "derivative_on", "implementation"}
+        known = {"type", "description", "kp", "ki", "kd", "lam", "mu", "terms", "ts", "u_min", "u_max", "derivative_on", "implementation",
+                 "realisation"}  # [realisation]: the stored design (pservo.controllers.realisation), read apart
         unknown = sorted(set(data) - known)
         if unknown:
             raise BadInput(f"{source}: unknown key(s) {', '.join(unknown)}")

@@ -63,8 +63,10 @@ import numpy as np
 
 from pservo.controllers.params import Implementation
 from pservo.errors import BadInput
-from pservo.fractional.approx import RationalApprox, fit_power, oustaloup, refined_oustaloup, tustin
 from pservo.fractional.fotf import FOTF
+
+# The designs (pservo.fractional.approx: scipy.optimize) are imported where they run:
+# a controller built from a stored realisation (pservo.controllers.realisation) never loads them.
 
 
 @dataclass(frozen=True)
@@ -80,7 +82,9 @@ class OperatorDesign:
     integrator: bool = False  #: a trapezoidal accumulator follows the sections
     gl_weights: tuple[float, ...] = ()  #: Grunwald-Letnikov weights times ts^-a
     full_memory: bool = False
-    approx: RationalApprox | None = None  #: the rational part, with its measured errors
+    approx: "RationalApprox | None" = None  #: the rational part, with its measured errors (fresh designs only)
+    max_mag_db: float | None = None  #: the rational part's max |dB| error against (jw)^a on its band
+    max_phase_deg: float | None = None  #: ...and its max |deg| error (None: no rational part, or GL)
 
     @property
     def states(self) -> int:
@@ -125,6 +129,8 @@ def _rolloff(ts: float, w_f: float, differentiate: bool) -> RationalApprox:
     frequency in the band (0.915 for w_f = 1000 rad/s at 1 ms, pi/4 at
     pi/(2 ts)). With K = 2/ts it tends to jw exactly.
     """
+    from pservo.fractional.approx import RationalApprox, tustin
+
     target = FOTF.s_power(1.0) if differentiate else FOTF.constant(1.0)
     zeros = [0.0] if differentiate else []
     top = min(w_f, 0.9 * math.pi / ts)
@@ -135,6 +141,7 @@ def _rolloff(ts: float, w_f: float, differentiate: bool) -> RationalApprox:
 def _fewest_states_fit(a: float, ts: float, impl: Implementation) -> RationalApprox:
     """The fit with the fewest states (at most ``order``) within the tolerances,
     searched downwards from ``order`` while the next smaller still meets them."""
+    from pservo.fractional.approx import fit_power
 
     def fit(n):
         return fit_power(a, impl.w_low, impl.w_high, n, ts, high_gain_cap=impl.high_gain_cap)
@@ -154,6 +161,8 @@ def _fewest_states_fit(a: float, ts: float, impl: Implementation) -> RationalApp
 
 
 def _combine(parts: list[RationalApprox], ts: float, a: float, w_low: float, w_high: float, method: str) -> RationalApprox:
+    from pservo.fractional.approx import RationalApprox
+
     e = np.concatenate([p.one_minus_zeros for p in parts])
     c = np.concatenate([p.one_minus_poles for p in parts])
     gain = float(np.prod([p.gain for p in parts]))
@@ -188,6 +197,8 @@ def design_operator(a: float, ts: float, impl: Implementation) -> OperatorDesign
             if rest > 0 and w_f > 0:
                 parts.append(_rolloff(ts, w_f, differentiate=False))
         else:
+            from pservo.fractional.approx import oustaloup, refined_oustaloup, tustin
+
             design = oustaloup if method == "oustaloup" else refined_oustaloup
             frac = rest
             if rest >= 1:
@@ -205,7 +216,8 @@ def design_operator(a: float, ts: float, impl: Implementation) -> OperatorDesign
         approx = _combine(parts, ts, rest, impl.w_low, min(impl.w_high, 0.99 * math.pi / ts), method)
         r, c = _sections_from(approx)
         gain = approx.gain
-    return OperatorDesign(a, ts, "sections", gain, r, c, integrator, approx=approx)
+    errors = {} if approx is None else {"max_mag_db": float(approx.max_mag_db), "max_phase_deg": float(approx.max_phase_deg)}
+    return OperatorDesign(a, ts, "sections", gain, r, c, integrator, approx=approx, **errors)
 
 
 def _prefix_sums(w: tuple[float, ...]) -> tuple[float, ...]:

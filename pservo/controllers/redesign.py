@@ -48,12 +48,9 @@ from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import numpy as np
-from scipy.optimize import minimize_scalar
 
+from pservo.controllers.params import MAX_SAMPLES, parse_plant  # noqa: F401 (MAX_SAMPLES: re-exported)
 from pservo.errors import BadInput
-
-#: Most samples a redesign simulates (the recursion is O(n^2)).
-MAX_SAMPLES = 20000
 
 
 @dataclass(frozen=True)
@@ -85,19 +82,6 @@ class LoopMatch:
             "t_end": self.t_end,
             "trim_range_db": list(self.trim_range_db),
         }
-
-
-def parse_plant(text: str):
-    """The plant of a redesign: a strictly proper transfer function (BadInput otherwise)."""
-    from pservo.fractional import parse
-
-    try:
-        plant = parse(text)
-    except BadInput as exc:
-        raise BadInput(f"implementation loop_plant {text!r}: {exc}") from None
-    if not plant.is_strictly_proper:
-        raise BadInput(f"implementation loop_plant {text!r} must be strictly proper (a plant, not a controller)")
-    return plant
 
 
 def sampled_loop(gain: float, m: np.ndarray, r: np.ndarray) -> np.ndarray:
@@ -161,6 +145,8 @@ def _loop_match(params) -> LoopMatch:
 
 
 def _redesign(params) -> LoopMatch:
+    from scipy.optimize import minimize_scalar
+
     from pservo.controllers.sumofpowers import SumOfPowersController
     from pservo.fractional.stability import is_stable
     from pservo.fractional.timeresp import step_response, zoh_pulse_response

@@ -48,7 +48,9 @@ from pservo.fractional import FOTF
 class SumOfPowersController(Controller):
     """A PID, a PI^lambda D^mu or any sum of k s^a, as a discrete real-time filter."""
 
-    def __init__(self, params: ControllerParams):
+    def __init__(self, params: ControllerParams, realisation=None):
+        """``realisation``: a :class:`pservo.controllers.realisation.Realisation` of
+        ``params`` to run (nothing designed); None: designed on first use."""
         params.check()
         self.params = params
         self.ts = float(params.ts)
@@ -66,23 +68,32 @@ class SumOfPowersController(Controller):
         self._i_out = 0.0
         self._trim = 1.0
         self.loop_match = None  #: the redesign (LoopMatch) once built, if the implementation names a plant
-        if params.implementation.loop_plant:
+        self.realisation = realisation  #: what it runs, if built from one (else designed: None)
+        if realisation is not None or params.implementation.loop_plant:
             self._build()  # the redesign takes ~0.1 s and may refuse the plant: now, not in the loop
 
     # design (lazy) ----------------------------------------------------------
     def _build(self) -> None:
         impl = self.params.implementation
-        g = 1.0
-        if impl.loop_plant:  # digital redesign against the plant: one gain trim (redesign.py)
-            from pservo.controllers.redesign import loop_match
+        real = self.realisation
+        if real is not None:  # stored coefficients: nothing designed
+            g = real.gain_trim
+            self.loop_match = real.loop_match
+            designs = list(real.operators)
+        else:
+            g = 1.0
+            if impl.loop_plant:  # digital redesign against the plant: one gain trim (redesign.py)
+                from pservo.controllers.redesign import loop_match
 
-            self.loop_match = loop_match(self.params)
-            g = self.loop_match.gain
+                self.loop_match = loop_match(self.params)
+                g = self.loop_match.gain
+            ops = impl.operators_only()
+            designs = [design_operator(a, self.ts, ops) for _, a in self._int_terms + self._der_terms]
         self._trim = g
         self.kp = self._kp0 * g
-        ops = impl.operators_only()
-        self._ints = [OperatorState(design_operator(a, self.ts, ops), k * g) for k, a in self._int_terms]
-        self._ders = [OperatorState(design_operator(a, self.ts, ops), k * g) for k, a in self._der_terms]
+        n_int = len(self._int_terms)
+        self._ints = [OperatorState(d, k * g) for (k, _), d in zip(self._int_terms, designs[:n_int])]
+        self._ders = [OperatorState(d, k * g) for (k, _), d in zip(self._der_terms, designs[n_int:])]
         self._d_plan = [self._plan(op) for op in self._ders]
         self._i_plan = [self._plan(op) for op in self._ints]
 
@@ -204,12 +215,18 @@ class SumOfPowersController(Controller):
         data = self.params.to_dict()
         data["expression"] = str(self.ideal_tf())
         data["states"] = sum(op.design.states for op in self.operators)
-        errors = [op.design.approx for op in self.operators if op.design.approx is not None]
+        errors = [op.design for op in self.operators if op.design.max_mag_db is not None]
         if self.loop_match is not None:
             data["loop_match"] = self.loop_match.to_dict()
         if errors:
             data["operator_max_mag_db"] = max(x.max_mag_db for x in errors)
             data["operator_max_phase_deg"] = max(x.max_phase_deg for x in errors)
+        if self.realisation is not None:
+            data["realisation"] = self.realisation.summary()
+        else:  # designed here, from parameters (the tuner's candidates, a library caller)
+            from pservo.controllers.realisation import DESIGN_VERSION, design_hash
+
+            data["realisation"] = {"hash": design_hash(self.params), "version": DESIGN_VERSION, "source": "designed"}
         return data
 
     # frequency domain -------------------------------------------------------
