@@ -163,3 +163,25 @@ def test_fractional_model_under_random_commands_matches_an_fft_superposition():
     got = _device_run(dev, u)  # got[n-1] = y(n ts)
     want = timeresp.zoh_response(parse(text), u, TS)  # want[k] = y(k ts)
     assert np.max(np.abs(got[:-1] - want[1:])) < 1e-9 * np.max(np.abs(want))
+
+
+def test_expm_matches_a_40_digit_reference_on_the_models_zoh_matrices_and_random_ones():
+    import mpmath
+
+    from pservo.devices.expm import expm
+
+    mpmath.mp.dps = 40
+    rng = np.random.default_rng(12)
+    cases = [(np.zeros((1, 1)), 0.0), (np.array([[0.0, 1.0], [0.0, 0.0]]), 2.3e-16)]  # nilpotent: the integrator
+    for den in ([0.000725, 0.02704, 1.0, 0.0], [0.045**2, 2 * 0.61 * 0.045, 1.0]):  # H and G, augmented (ZOH)
+        den = np.array(den) / den[0]
+        n = len(den) - 1
+        aug = np.zeros((n + 1, n + 1))
+        aug[: n - 1, 1:n] = np.eye(n - 1)
+        aug[n - 1, :n] = -den[1:][::-1]
+        aug[n - 1, n] = 1.0
+        cases += [(aug * ts, 1e-14) for ts in (1e-4, 1e-3, 0.1, 1.0)]  # measured <= 1.8e-15
+    cases += [(rng.normal(size=(k, k)) * scale, 1e-12) for k in (2, 4, 7) for scale in (1e-3, 1.0, 30.0)]  # <= 1.6e-13
+    for a, tol in cases:
+        ref = np.array(mpmath.expm(mpmath.matrix(a.tolist())).tolist(), dtype=float)
+        assert np.max(np.abs(expm(a) - ref)) <= tol * max(1.0, np.max(np.abs(ref))), a

@@ -13,16 +13,22 @@ from __future__ import annotations
 import math
 import shlex
 import time
+from typing import TYPE_CHECKING
 
 import click
-from rich.progress import BarColumn, Progress, TextColumn
-from rich.table import Table
 
 from pservo.cli.context import AppContext, plain, refuse_directory
 from pservo.errors import RunFailed
-from pservo.protocols import TRACK_REFS
-from pservo.protocols.files import TS_RANGE
-from pservo.runner import RunResult, run_identify, run_track, run_warmup
+
+if TYPE_CHECKING:
+    from pservo.runner import RunResult
+
+# The runner, the protocols and rich's progress and tables are imported by the
+# commands that run (start-up, issue 12): ``pservo --help`` loads none of them.
+# The protocols' choices, as constants here (tests/test_startup.py checks that
+# they are pservo.protocols.TRACK_REFS and pservo.protocols.files.TS_RANGE):
+TRACK_REFS = ("sine", "step", "ramp", "multistep")
+TS_RANGE = (1e-5, 0.1)
 
 #: exit status of an aborted run (128 + SIGINT, the shell's convention for Ctrl-C)
 EXIT_ABORTED = 130
@@ -42,6 +48,8 @@ class _ProgressView:
     would make ticks late, gets one short plain line a second."""
 
     def __init__(self, app: AppContext, title: str):
+        from rich.progress import BarColumn, Progress, TextColumn
+
         self._bar = Progress(
             TextColumn("[bold]{task.description}"),
             BarColumn(),
@@ -93,6 +101,8 @@ def _fmt(value, scale=1.0, digits=4) -> str:
 
 
 def _report(app: AppContext, result: RunResult, extra_rows=()) -> None:
+    from rich.table import Table
+
     m = result.metrics
     table = Table(title=f"{result.kind}: {result.status}", show_header=True, header_style="bold")
     table.add_column("quantity")
@@ -166,6 +176,8 @@ def _command_line() -> str:
 @click.pass_obj
 def warmup_cmd(app: AppContext, moves, ts, protocol):
     """Warm the rig up: dozens of random moves under a P loop (friction settles)."""
+    from pservo.runner import run_warmup
+
     with _ProgressView(app, "warmup") as view:
         result = run_warmup(moves=moves, ts=ts, protocol=protocol, progress=view, **_common(app))
     errors = result.summary.get("final_errors_m", [])
@@ -194,6 +206,8 @@ def identify_group():
 @click.pass_obj
 def identify_step_cmd(app: AppContext, ts, protocol):
     """Point-to-point steps under the P loop of 4 V/m, recorded for the step fit."""
+    from pservo.runner import run_identify
+
     with _ProgressView(app, "identify step") as view:
         result = run_identify("step", ts=ts, protocol=protocol, progress=view, **_common(app))
     _finish(app, result, [("steps", str(len(result.summary.get("steps", []))), "")])
@@ -208,6 +222,8 @@ def identify_step_cmd(app: AppContext, ts, protocol):
 @click.pass_obj
 def identify_dft_cmd(app: AppContext, ts, protocol, amplitude, period, m):
     """A square-wave set signal under the P loop, 2M whole periods in steady state for the DFT."""
+    from pservo.runner import run_identify
+
     with _ProgressView(app, "identify dft") as view:
         result = run_identify("dft", ts=ts, protocol=protocol, amplitude=amplitude, period=period, m=m,
                               progress=view, **_common(app))
@@ -233,6 +249,8 @@ def identify_dft_cmd(app: AppContext, ts, protocol, amplitude, period, m):
 def track_cmd(app: AppContext, ref, controller, amplitude, offset, frequency, duration, ts, protocol):
     """A tracking test (sine, step, ramp, multistep) with the paper's durations by default."""
     refuse_directory(controller, "a controller file or expression")
+    from pservo.runner import run_track
+
     with _ProgressView(app, f"track {ref}") as view:
         result = run_track(ref, controller, amplitude=amplitude, offset=offset, frequency=frequency, duration=duration,
                            ts=ts, protocol=protocol, progress=view, **_common(app))

@@ -11,8 +11,8 @@ import math
 from pathlib import Path
 
 import click
-from rich.table import Table
-from rich.text import Text
+
+# rich's tables are imported by the commands that print them (start-up, issue 12)
 
 from pservo.cli.context import AppContext, plain
 from pservo.errors import BadInput
@@ -34,6 +34,8 @@ def _g(x, digits=4) -> str:
 def fit_cmd(app: AppContext, run, method, output):
     """Fit a model to an identification run; write a model file, print fit % and J."""
     from pservo.analysis.fit import fit_run_file
+
+    from rich.table import Table
 
     result, path = fit_run_file(run, method, output)
     table = Table(title=f"{method} fit of {run.name}: {result.expression}", header_style="bold")
@@ -65,6 +67,8 @@ def fit_cmd(app: AppContext, run, method, output):
 @click.pass_obj
 def tune_cmd(app: AppContext, model, controller, output, map_file, ts, u_max, ms_max, protocol):
     """Tune a PID or PI^lambda D^mu on a model (valve -> position) for minimum ISE."""
+    from rich.table import Table
+
     from pservo.analysis.tune import tune_model
     from pservo.store.modelfile import resolve_model
 
@@ -94,6 +98,9 @@ def tune_cmd(app: AppContext, model, controller, output, map_file, ts, u_max, ms
 @click.pass_obj
 def report_cmd(app: AppContext, runs, fmt, figures):
     """Tables of runs in the paper's Table 1 layout (ISE per reference and controller)."""
+    from rich.table import Table
+    from rich.text import Text
+
     from pservo.analysis import report
 
     rows = report.rows_of(runs)

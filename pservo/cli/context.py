@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
-from rich.console import Console
-from rich.markup import escape
-
 from pservo.errors import BadInput
+
+# rich is imported when a command first prints (start-up, issue 12: --help and --version never do)
 
 
 @dataclass
@@ -20,13 +20,21 @@ class AppContext:
     verbosity: int = 0  #: -1 quiet, 0 normal, >0 verbose
     realtime: bool = False  #: pace virtual-clock devices to the wall clock
 
-    def __post_init__(self) -> None:
-        # Progress and messages go to stderr; results (tables, json, paths) to stdout.
-        # Results are data, never markup: "[aborted]" in a table cell or a path with
-        # brackets prints as it is. Messages on stderr may use markup ("[yellow]note:[/]"),
-        # so the text from users and run files in them goes through :func:`plain`.
-        self.err = Console(stderr=True, quiet=self.verbosity < 0, soft_wrap=True)  # a message stays one line
-        self.out = Console(highlight=False, soft_wrap=True, markup=False)
+    # Progress and messages go to stderr; results (tables, json, paths) to stdout.
+    # Results are data, never markup: "[aborted]" in a table cell or a path with
+    # brackets prints as it is. Messages on stderr may use markup ("[yellow]note:[/]"),
+    # so the text from users and run files in them goes through :func:`plain`.
+    @cached_property
+    def err(self):
+        from rich.console import Console
+
+        return Console(stderr=True, quiet=self.verbosity < 0, soft_wrap=True)  # a message stays one line
+
+    @cached_property
+    def out(self):
+        from rich.console import Console
+
+        return Console(highlight=False, soft_wrap=True, markup=False)
 
 
 def refuse_directory(spec, what: str) -> None:
@@ -38,4 +46,6 @@ def refuse_directory(spec, what: str) -> None:
 
 def plain(value) -> str:
     """``value`` as text that rich prints as it is (markup escaped)."""
+    from rich.markup import escape
+
     return escape(str(value))

@@ -10,7 +10,6 @@ import threading
 from pathlib import Path
 
 import click
-from rich.table import Table
 
 from pservo.cli.context import AppContext, plain
 
@@ -37,6 +36,8 @@ def check(app: AppContext, duration: float, fmt: str) -> None:
         app.out.print_json(json.dumps(report.as_dict(), default=str))
         return
     lo, mean, hi = report.position_m
+    from rich.table import Table
+
     table = Table(title=f"pservo check: {report.device.get('kind')}", show_header=True)
     table.add_column("what")
     table.add_column("value", justify="right")

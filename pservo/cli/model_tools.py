@@ -14,12 +14,15 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
-import numpy as np
 
 from pservo.cli.context import AppContext, plain, refuse_directory
 from pservo.errors import BadInput, PservoError
+
+if TYPE_CHECKING:
+    import numpy as np  # imported by the commands (start-up, issue 12)
 
 FORMATS = ["table", "csv", "json"]
 #: Rows shown by ``--format table`` (csv and json give every sample).
@@ -65,7 +68,7 @@ def _json_number(x: float):
     return float(x) if math.isfinite(x) else None
 
 
-def _emit(app: AppContext, fmt: str, columns: dict[str, np.ndarray], meta: dict, title: str) -> None:
+def _emit(app: AppContext, fmt: str, columns: dict[str, "np.ndarray"], meta: dict, title: str) -> None:
     names = list(columns)
     n = len(columns[names[0]])
     if fmt == "csv":
@@ -106,6 +109,8 @@ def _emit(app: AppContext, fmt: str, columns: dict[str, np.ndarray], meta: dict,
 def response_cmd(app: AppContext, plant: str, controller, kind: str, t_end: float, dt: float, fmt: str, plot):
     """Response of a model PLANT (file, G/H/H_fo or expression) to a unit input,
     or of its unity-feedback loop with --controller. Exact (Laplace inversion)."""
+    import numpy as np
+
     from pservo.fractional.stability import is_stable
     from pservo.fractional.timeresp import response
     from pservo.store.modelfile import resolve_model
@@ -153,6 +158,8 @@ def response_cmd(app: AppContext, plant: str, controller, kind: str, t_end: floa
 def bode_cmd(app: AppContext, system_spec: str, w_min: float, w_max: float, points: int, ts, fmt: str, plot):
     """Exact frequency response of a model or a controller (pid, fopid, file or
     expression); with --ts also that of the controller's discrete implementation."""
+    import numpy as np
+
     from pservo.store.modelfile import resolve_model
 
     refuse_directory(system_spec, "a model or controller file or expression")

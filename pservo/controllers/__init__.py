@@ -38,8 +38,9 @@ def controller_from_params(params: ControllerParams) -> SumOfPowersController:
     return SumOfPowersController(params)
 
 
-def _resolve(spec: str, ts: float | None) -> tuple[ControllerParams, dict | None, str]:
-    """(parameters, the file's [realisation] table or None, what to call it in messages)."""
+def _resolve(spec: str, ts: float | None) -> tuple[ControllerParams, dict | None, str, float | None]:
+    """(parameters, the file's [realisation] table or None, what to call it in messages,
+    ``ts`` if it overrode the file's sample time else None)."""
     from pservo.fractional import parse
     from pservo.paths import calibration
     from pservo.store.modelfile import read_toml
@@ -58,10 +59,13 @@ def _resolve(spec: str, ts: float | None) -> tuple[ControllerParams, dict | None
     else:
         params = params_from_terms(parse(text), text=text)
         where = f"controller {text}"
-    if ts is not None:
-        params = params.replace(ts=float(ts))
+    override = None
+    if ts is not None and float(ts) != params.ts:
+        override = float(ts)
+        params = params.replace(ts=override)
+        where += f" at ts = {override:g} s"
     params.check()
-    return params, stored, where
+    return params, stored, where, override
 
 
 def resolve_controller_params(spec: str, ts: float | None = None) -> ControllerParams:
@@ -82,8 +86,8 @@ def load_controller(spec: str, ts: float | None = None, cache: bool = True) -> S
     is "stored", "cached" or "designed"."""
     from pservo.controllers.realisation import realise
 
-    params, stored, where = _resolve(spec, ts)
-    return SumOfPowersController(params, realise(params, stored, where, cache=cache, spec=spec.strip(), ts=ts))
+    params, stored, where, override = _resolve(spec, ts)
+    return SumOfPowersController(params, realise(params, stored, where, cache=cache, spec=spec.strip(), ts=override))
 
 
 def design_controller_file(spec: str, out, ts: float | None = None) -> tuple[SumOfPowersController, float]:
@@ -96,7 +100,7 @@ def design_controller_file(spec: str, out, ts: float | None = None) -> tuple[Sum
     from pservo.controllers.realisation import controller_file_text, design
     from pservo.paths import calibration
 
-    params, _, _ = _resolve(spec, ts)
+    params = _resolve(spec, ts)[0]
     text = spec.strip()
     source = None
     if text in SHIPPED_CONTROLLERS or text.endswith(".toml") or Path(text).is_file():

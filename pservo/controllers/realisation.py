@@ -386,8 +386,9 @@ def cache_store(real: Realisation) -> Path | None:
 def realise(params: ControllerParams, stored=None, where: str = "controller", cache: bool = True,
             spec: str = "", ts: float | None = None) -> Realisation:
     """The realisation of ``params``: the stored table if it matches, else the
-    cached one, else designed now (and cached; a RealisationNote warning says so
-    when the design ran an optimiser or a stored table was stale)."""
+    cached one, else designed now; a design that ran an optimiser is cached and
+    a RealisationNote warning says so (reason "stale": the stored table is for
+    other parameters; "missing": there was none)."""
     import warnings
 
     stale = False
@@ -404,11 +405,11 @@ def realise(params: ControllerParams, stored=None, where: str = "controller", ca
     real = design(params)
     seconds = time.perf_counter() - t0
     path = cache_store(real) if cache and needs_optimising(params) else None
-    if stale or needs_optimising(params):
+    if needs_optimising(params):  # a closed-form design (tustin, Oustaloup, GL) is as quick as reading one
         what = "its stored realisation is for other parameters" if stale else "it has no stored realisation"
         kept = f"; kept in {path}" if path is not None else ""
         warnings.warn(
-            RealisationNote(f"{where}: {what}: designed at ts = {params.ts:g} s in {seconds:.1f} s{kept}",
+            RealisationNote(f"{where}: {what}: designed in {seconds:.1f} s{kept}",
                             "stale" if stale else "missing", seconds, path, spec, ts),
             stacklevel=2,
         )

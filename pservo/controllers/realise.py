@@ -54,7 +54,7 @@ Python floats: cheaper than numpy at this size (1.5 us per FOPID update).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
 from itertools import accumulate, islice, repeat
 from operator import mul, sub
@@ -82,7 +82,8 @@ class OperatorDesign:
     integrator: bool = False  #: a trapezoidal accumulator follows the sections
     gl_weights: tuple[float, ...] = ()  #: Grunwald-Letnikov weights times ts^-a
     full_memory: bool = False
-    approx: "RationalApprox | None" = None  #: the rational part, with its measured errors (fresh designs only)
+    #: the rational part, with its measured errors (fresh designs only; not compared: the coefficients are)
+    approx: "RationalApprox | None" = field(default=None, compare=False)
     max_mag_db: float | None = None  #: the rational part's max |dB| error against (jw)^a on its band
     max_phase_deg: float | None = None  #: ...and its max |deg| error (None: no rational part, or GL)
 

@@ -7,7 +7,7 @@ command of that instant; both paths below are exact for that input:
 
 - rational (integer-order) models: the exact ZOH discretisation of a
   state-space realisation (controllable canonical form; Ad, Bd from the matrix
-  exponential of the augmented matrix, scipy.linalg.expm: C. Van Loan,
+  exponential of the augmented matrix (pservo.devices.expm, Higham's Pade 13): C. Van Loan,
   "Computing integrals involving the matrix exponential", IEEE TAC 23 (1978)
   395-404): x_{n+1} = Ad x_n + Bd u_n, y_{n+1} = C x_{n+1} + D u_n. Exact to
   rounding for the low orders of the paper's models (the companion form loses
@@ -72,7 +72,7 @@ class _RationalZOH:
     one sample interval and returns the output at the next instant."""
 
     def __init__(self, tf: FOTF, ts: float):
-        import scipy.linalg
+        from pservo.devices.expm import expm  # not scipy.linalg's: start-up (issue 12)
 
         num, den = tf.num_den_polys()
         den = np.trim_zeros(np.asarray(den, dtype=float), "f")
@@ -89,7 +89,7 @@ class _RationalZOH:
         if n:
             aug[n - 1, :n] = -den[1:][::-1]
             aug[n - 1, n] = 1.0
-        e = scipy.linalg.expm(aug * ts)
+        e = expm(aug * ts)
         self._ad, self._bd = e[:n, :n], e[:n, n]
         self._x = np.zeros(n)
 
