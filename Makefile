@@ -13,6 +13,7 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test]'
+	$(PY) -m pservo.devices.sim.aot   # the sim kernel ahead of time (start-up); on failure numba is used
 	touch $(STAMP)
 
 test: $(STAMP)

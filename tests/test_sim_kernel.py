@@ -66,3 +66,32 @@ def test_uneven_advances_split_into_equal_substeps():
             b.advance(0.5e-3)
     assert a.state.t == pytest.approx(0.1)
     assert a.state.x == pytest.approx(b.state.x, abs=1e-12)
+
+
+def test_the_ahead_of_time_kernel_gives_the_numbers_of_numba_s():
+    """When the kernel is built ahead of time (make install), it is the same
+    functions through the same compiler: the same numbers, bit for bit."""
+    from pservo.devices.sim import aot, kernel, kernel_jit
+
+    compiled = aot.load()
+    if compiled is None:
+        pytest.skip("the sim kernel is not built ahead of time here (python -m pservo.devices.sim.aot)")
+    params = sim_params()
+    par = kernel.pack_params(params)
+    from pservo.devices.sim import reference as ref
+
+    start = kernel.pack_state(ref.initial_state(params, 0.25, 0.7))
+    a, b = start.copy(), start.copy()
+    for k, volts in enumerate(_commands(5, 600)):
+        u = (volts - 5.0) / 5.0
+        assert compiled(a, par, u, 10, 1e-4) == kernel_jit.advance(b, par, u, 10, 1e-4), k
+        assert np.array_equal(a, b)
+
+
+def test_an_edited_kernel_is_not_run_from_a_stale_build(monkeypatch, tmp_path):
+    from pservo.devices.sim import aot
+
+    if aot.load() is None:
+        pytest.skip("the sim kernel is not built ahead of time here")
+    monkeypatch.setattr(aot, "stamp", lambda numba_version=None: "another kernel")
+    assert aot.load() is None

@@ -1,6 +1,19 @@
 """The fast kernel of the simulated rig: the sub-steps of
 :mod:`pservo.devices.sim.reference`, compiled with numba.
 
+``kernel.advance`` is, in this order of preference (chosen on first use):
+
+1. ahead-of-time compiled (:mod:`pservo.devices.sim.aot`, built by ``make
+   install`` into ``_kernel_aot*.so`` beside this file): loading it costs
+   nothing beyond numpy, no numba at run time;
+2. numba's ``njit(cache=True)`` (:mod:`pservo.devices.sim.kernel_jit`): the
+   first run of a fresh clone compiles it into ``__pycache__`` (a few
+   seconds), later runs load it from there (numba's start-up, about 1 s).
+
+The compiled module is used only if its stamp (the SHA-256 of the kernel's
+source, numba's and Python's versions) matches: an edited kernel falls back
+to numba until rebuilt. ``PSERVO_SIM_KERNEL=jit`` forces numba.
+
 Method and accuracy: identical to the reference (fixed explicit sub-steps,
 0.1 ms by default, same order of operations); the two agree to rounding
 (tested to 1e-9 m on positions over a simulated second; measured 3e-16 m).
@@ -16,7 +29,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
 from pservo.devices.sim.params import SimParams
 from pservo.devices.sim.reference import SimState
@@ -69,112 +81,35 @@ def unpack_state(a: np.ndarray) -> SimState:
     )  # fmt: skip
 
 
-@njit(cache=True)
-def _edge_flow(c, pa, pb, par):
-    if pa >= pb:
-        up, down, sign = pa, pb, 1.0
-    else:
-        up, down, sign = pb, pa, -1.0
-    if up <= 0.0:
-        return 0.0
-    r = down / up
-    b, rl = par[B], par[RL]
-    if r <= b:
-        f = 1.0
-    elif r <= rl:
-        z = (r - b) / (1.0 - b)
-        f = math.sqrt(1.0 - z * z)
-    elif r < 1.0:
-        f = par[PHI_RL] * (1.0 - r) / (1.0 - rl)
-    else:
-        f = 0.0
-    return sign * c * par[FLOWK] * up * f
+def __getattr__(name: str):
+    # ``advance`` (and the helpers, for tests) resolved on first use, then a plain attribute
+    if name == "advance":
+        fn = _load_advance()
+        globals()["advance"] = fn
+        return fn
+    if name in ("_edge_flow", "_chamber_rate"):
+        from pservo.devices.sim import kernel_jit
+
+        return getattr(kernel_jit, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-@njit(cache=True)
-def _chamber_rate(p_ch, volume, volume_rate, q_supply, q_exhaust, par):
-    q = q_supply - q_exhaust
-    alpha = par[A_IN] if q > 0.0 else par[A_OUT]
-    return par[RT] / volume * alpha * q - par[A_WORK] * p_ch * volume_rate / volume
+#: which implementation ``advance`` is: "aot" or "jit" (set on first use)
+backend: str | None = None
 
 
-@njit(cache=True)
-def advance(st, par, u, n, h):
-    """Advance the state vector ``st`` in place by n sub-steps of h (s) with the
-    normalised valve input u held (see the reference module for each step).
-    Returns (x, t, p1, p2) after the step, to spare the caller array look-ups."""
-    wv, zv = par[WV], par[ZV]
-    x, v, p1, p2, s, sd, w, stuck, dwell, t = st[X], st[V], st[P1], st[P2], st[S], st[SD], st[W], st[STUCK], st[DWELL], st[T]
-    area, m, visc = par[AREA], par[MASS], par[VISC]
-    for _ in range(n):
-        # spool
-        sd += h * (wv * wv * (u - s) - 2.0 * zv * wv * sd)
-        s += h * sd
-        # opening and edge conductances
-        sa = min(abs(s), 1.0)
-        if par[G] < 1e-9:
-            a = sa
-        else:
-            a = math.tanh(par[G] * sa) / par[TANH_G]
-        c_open = par[CMAX] * a + par[CLK]
-        c_leak = par[CLK]
-        if s >= 0.0:
-            c_s1, c_2e, c_s2, c_1e = c_open, c_open, c_leak, c_leak
-        else:
-            c_s1, c_2e, c_s2, c_1e = c_leak, c_leak, c_open, c_open
-        # pressures
-        vol1 = par[V0] + area * x
-        vol2 = par[V0] + area * (par[STROKE] - x)
-        dp1 = _chamber_rate(p1, vol1, area * v, _edge_flow(c_s1, par[PS], p1, par), _edge_flow(c_1e, p1, par[PA], par), par)
-        dp2 = _chamber_rate(p2, vol2, -area * v, _edge_flow(c_s2, par[PS], p2, par), _edge_flow(c_2e, p2, par[PA], par), par)
-        p1 += h * dp1
-        p2 += h * dp2
-        # piston with Karnopp friction
-        f_net = area * (p1 - p2) - par[LOAD]
-        k = 1.0 + par[CCOLD] * w
-        fs = par[FS] * k
-        fc = par[FC] * k
-        if stuck != 0.0:
-            dwell += h
-            breakaway = fs * (1.0 + par[DWG] * dwell / (dwell + par[DWT]))
-            into_stop = (x <= 0.0 and f_net < 0.0) or (x >= par[STROKE] and f_net > 0.0)
-            if abs(f_net) > breakaway and not into_stop:
-                stuck = 0.0
-                dwell = 0.0
-                v = h * (f_net - math.copysign(fs, f_net)) / (m + h * visc)
-        else:
-            v_old = v
-            z2 = (v_old / par[VS]) ** 2
-            # exp(-z2) < 1e-30 changes nothing in double precision: skip it
-            stribeck = (fs - fc) * math.exp(-z2) if z2 < 69.0 else 0.0
-            coulomb = math.copysign(1.0, v_old) * (fc + stribeck)
-            v_new = (m * v_old + h * (f_net - coulomb)) / (m + h * visc)
-            if v_new * v_old < 0.0 or abs(v_new) < par[VSTICK]:
-                if abs(f_net) <= fs:
-                    stuck = 1.0
-                    dwell = 0.0
-                    v_new = 0.0
-                elif v_new * v_old < 0.0:
-                    v_new = h * (f_net - math.copysign(fs, f_net)) / (m + h * visc)
-            v = v_new
-        x += h * v
-        # end stops
-        stroke = par[STROKE]
-        if x <= 0.0 or x >= stroke:
-            x = min(max(x, 0.0), stroke)
-            if (x == 0.0 and v < 0.0) or (x == stroke and v > 0.0):
-                v = -par[E] * v
-            push = -f_net if x == 0.0 else f_net
-            if abs(v) < par[VSTOP] or (push > 0.0 and abs(v) * m <= h * push):
-                v = 0.0
-                if stuck == 0.0:
-                    stuck = 1.0
-                    dwell = 0.0
-        # cold state
-        if stuck != 0.0:
-            w += h * (1.0 - w) / par[TAU]
-        else:
-            w -= h * w * abs(v) / par[DW]
-        t += h
-    st[X], st[V], st[P1], st[P2], st[S], st[SD], st[W], st[STUCK], st[DWELL], st[T] = x, v, p1, p2, s, sd, w, stuck, dwell, t
-    return x, t, p1, p2
+def _load_advance():
+    global backend
+    import os
+
+    if os.environ.get("PSERVO_SIM_KERNEL", "") != "jit":
+        from pservo.devices.sim import aot
+
+        fn = aot.load()
+        if fn is not None:
+            backend = "aot"
+            return fn
+    from pservo.devices.sim import kernel_jit
+
+    backend = "jit"
+    return kernel_jit.advance
