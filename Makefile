@@ -14,6 +14,7 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test]'
 	$(PY) -m pservo.devices.sim.aot   # the sim kernel ahead of time (start-up); on failure numba is used
+	$(PY) -m compileall -q pservo     # byte code now: also where PYTHONDONTWRITEBYTECODE is set
 	touch $(STAMP)
 
 test: $(STAMP)

@@ -11,8 +11,10 @@ check and the model track within 0.6 s; the sim track within 1.0 s; report
 on 10 runs within 1.0 s; report --figures within 0.3 s per figure (the
 figures row's time minus the report row's, over the number of figures).
 
-The numba kernels' cache (``__pycache__`` beside the kernels) is filled by an
-untimed sim track first, as the first run of a fresh clone fills it.
+Untimed first, as ``make install`` and the first run of a fresh clone do:
+pservo is byte-compiled, and an untimed sim track fills numba's cache where
+the sim kernel is not built ahead of time. The sim kernel's back end (aot or
+jit) is printed.
 
 Usage: ``python bench/startup.py [--repeats N]``
 """
@@ -66,7 +68,10 @@ def main(argv: list[str]) -> None:
     env.setdefault("XDG_CACHE_HOME", str(work / "cache"))  # the controller cache (empty: shipped files are stored)
     try:
         runs = work / "runs10"
-        # untimed: fill the numba cache (as a fresh clone's first sim run does) and make 10 runs to report
+        # untimed, as make install and a fresh clone's first runs do: byte-compile pservo (this
+        # machine sets PYTHONDONTWRITEBYTECODE, which would make every run compile it from source),
+        # fill the numba cache where the kernel is not built ahead of time, and make 10 runs to report
+        subprocess.run([py, "-m", "compileall", "-q", str(Path(__file__).resolve().parents[1] / "pservo")], check=True)
         wall([ps, "-q", "--runs", str(work / "warm"), "track", "--ref", "step", "--duration", "0.1"], work, env)
         for i in range(10):
             ref = ("step", "sine", "ramp", "multistep", "step")[i % 5]
@@ -93,7 +98,10 @@ def main(argv: list[str]) -> None:
             (f"pservo report --figures (10 runs, {n_figures} figures)",
              [ps, "report", *run_files, "--figures", str(work / "figs2")], "figures"),
         ]
-        print(f"load average before: {loadavg()} ({os.cpu_count()} cores); median of {repeats} runs each")
+        backend = subprocess.run([py, "-c", "from pservo.devices.sim import kernel; kernel.advance; print(kernel.backend)"],
+                                 capture_output=True, text=True, env=env).stdout.strip()
+        print(f"load average before: {loadavg()} ({os.cpu_count()} cores); median of {repeats} runs each; "
+              f"sim kernel: {backend}")
         medians: dict[str, float] = {}
         for label, cmd, _ in rows:
             medians[label] = statistics.median(wall(cmd, work, env) for _ in range(repeats))

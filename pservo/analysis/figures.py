@@ -41,6 +41,13 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
+def _fixed_layout(fig, height_in: float) -> None:
+    """Margins for the report's 8-inch-wide time-series figures, fixed: tight_layout
+    would draw the whole figure once more to measure it (about half of each
+    figure's time, issue 12). Room for 6-character tick labels and one label line."""
+    fig.subplots_adjust(left=0.1, right=0.98, top=1.0 - 0.35 / height_in, bottom=0.55 / height_in, hspace=0.12)
+
+
 def _position_panel(ax, t, r, y) -> None:
     ax.plot(t, r, "k--", lw=1, label="reference")
     ax.plot(t, y, lw=1.2, label="position")
@@ -70,7 +77,7 @@ def track_figure(record, path) -> Path:
     ax[0].set_title(title, fontsize=9)
     for a in ax:
         a.grid(True, alpha=0.3)
-    fig.tight_layout()
+    _fixed_layout(fig, 7)
     return _save(fig, path)
 
 
@@ -91,7 +98,7 @@ def warmup_figure(record, path) -> Path:
         a.grid(True, alpha=0.3)
     title = f"warm-up: {Path(record.path).name} ({record.status_text}), {len(moves)} move(s)"
     ax[0].set_title(title, fontsize=9)
-    fig.tight_layout()
+    _fixed_layout(fig, 5.5)
     return _save(fig, path)
 
 
