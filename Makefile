@@ -31,4 +31,4 @@ bench: $(STAMP)
 	@for f in bench/*.py; do echo "== $$f"; $(PY) $$f || exit 1; done
 
 clean:
-	rm -rf $(VENV) runs build dist .pytest_cache
+	rm -rf $(VENV) runs build dist .pytest_cache pservo/devices/sim/_kernel_aot*

@@ -230,3 +230,16 @@ def test_the_run_file_records_the_realisation_it_ran(tmp_path):
     assert ran["hash"] == data["realisation"]["hash"] and ran["source"] == "stored"
     assert ran["version"] == rz.DESIGN_VERSION
     assert ran["operators"][1]["c"] == data["realisation"]["operators"][1]["c"]
+
+
+def test_files_pservo_writes_carry_their_realisation(tmp_path):
+    from pservo.controllers import save_controller_file
+
+    params = ControllerParams(type="fopid", kp=2.0, ki=1.5, kd=0.1, lam=0.6, mu=0.8)
+    path = tmp_path / "tuned.toml"
+    save_controller_file(path, params)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        back = load_controller(str(path))
+    assert back.params == params and back.realisation.source == "stored"
+    assert back.realisation.operators == design(params).operators

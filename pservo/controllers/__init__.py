@@ -112,8 +112,29 @@ def design_controller_file(spec: str, out, ts: float | None = None) -> tuple[Sum
     t0 = time.perf_counter()
     real = design(params)
     seconds = time.perf_counter() - t0
-    content = controller_file_text(params, real, source)
-    out = Path(out)
+    _write_text(Path(out), controller_file_text(params, real, source))
+    return SumOfPowersController(params, real), seconds
+
+
+def save_controller_file(path, controller_or_params, realisation: bool = True) -> None:
+    """Write a controller file (TOML, docs/controllers.md) from a controller or its
+    parameters, with its ``[realisation]`` (designed now unless the controller
+    carries one: a tuned controller is designed once, when it is written)."""
+    params = getattr(controller_or_params, "params", controller_or_params)
+    if not isinstance(params, ControllerParams):
+        raise BadInput(f"cannot save {type(controller_or_params).__name__} as a controller file")
+    if not realisation:
+        save_controller_params(Path(path), params)
+        return
+    from pservo.controllers.realisation import controller_file_text, design
+
+    params.check()
+    real = getattr(controller_or_params, "realisation", None) or design(params)
+    _write_text(Path(path), controller_file_text(params, real, None))
+
+
+def _write_text(out: Path, content: str) -> None:
+    """Write atomically: a partial file never replaces a good one."""
     tmp = out.with_name(out.name + ".tmp")
     try:
         tmp.write_text(content, encoding="utf-8")
@@ -124,15 +145,6 @@ def design_controller_file(spec: str, out, ts: float | None = None) -> tuple[Sum
         except OSError:
             pass
         raise BadInput(f"cannot write controller file {out}: {exc.strerror or exc}") from None
-    return SumOfPowersController(params, real), seconds
-
-
-def save_controller_file(path, controller_or_params) -> None:
-    """Write a controller file (TOML, design.md) from a controller or its parameters."""
-    params = getattr(controller_or_params, "params", controller_or_params)
-    if not isinstance(params, ControllerParams):
-        raise BadInput(f"cannot save {type(controller_or_params).__name__} as a controller file")
-    save_controller_params(Path(path), params)
 
 
 def load_controller_file(path) -> SumOfPowersController:
