@@ -51,6 +51,16 @@ def _array(values, precision: str) -> str:
     return "{\n" + ",\n".join(lines) + "\n}"
 
 
+def _realisation_line(controller) -> str:
+    """Which coefficients these are: the realisation's hash (docs/controllers.md) and where they came from."""
+    real = getattr(controller, "realisation", None)
+    if real is not None:
+        return f"{real.hash} ({real.source}, design algorithm {real.version})"
+    from pservo.controllers.realisation import DESIGN_VERSION, design_hash
+
+    return f"{design_hash(controller.params)} (designed, design algorithm {DESIGN_VERSION})"
+
+
 def generate_c(controller: SumOfPowersController, name: str = "pservo_ctrl", precision: str = "double") -> tuple[str, str]:
     """(header text, source text) of the controller as C99."""
     if precision not in ("double", "float"):
@@ -76,6 +86,7 @@ def generate_c(controller: SumOfPowersController, name: str = "pservo_ctrl", pre
             state_fields.append(f"    {real} acc{idx}, accn{idx}, xp{idx}, xpn{idx}; /* accumulator */")
     header = f"""/* {name}: real-time controller exported by pservo (C99, no dependencies).
  * C(s) ideal: {controller.ideal_tf()}
+ * realisation: {_realisation_line(controller)}
  * ts = {controller.ts!r} s, output limits [{controller.u_min!r}, {controller.u_max!r}] V relative to the valve centre.
  * Anti-windup: clamping (the integral terms hold while the command is saturated
  * and the error drives it further). Derivative on the {controller.params.derivative_on}.
