@@ -19,7 +19,14 @@ fewer where ``tolerance_db`` / ``tolerance_deg`` are already met), ``derivative_
 Grunwald-Letnikov) and, to match the sampled loop to a known plant
 (:mod:`pservo.controllers.redesign`), ``loop_plant`` (an expression),
 ``loop_tolerance_db`` and ``loop_t_end`` (s). See :mod:`pservo.controllers.realise` for the methods and
-the defaults, chosen by measurement.
+the defaults, chosen by measurement. A ``[realisation]`` table (the stored
+design, :mod:`pservo.controllers.realisation`) is read apart; the format of
+the whole file is docs/controllers.md.
+
+Every number must be finite and in its stated range (:func:`check_number`:
+gains and [implementation] numbers within 1e12 in magnitude, ``ts`` in
+:data:`TS_RANGE`, orders in (0, 2), ...). This module validates only: it
+imports none of the design code (realise.py, redesign.py, scipy).
 """
 
 from __future__ import annotations

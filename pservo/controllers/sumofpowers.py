@@ -24,12 +24,16 @@ approach ramp, so the first error is small and so is the offset.
 A non-finite reference or measurement raises RunFailed (the states are left
 untouched), so that the runner stops the run instead of commanding NaN.
 
-Cost: construction is cheap (parameters only); the operator coefficients are
-designed on first use and cached per (order, ts, implementation), so changing
-gains never redesigns. ``update`` costs a fixed number of float operations.
-A controller whose implementation names ``loop_plant`` is built at once: the
-loop redesign (:mod:`pservo.controllers.redesign`, one gain trim on every
-term, about 0.1 s, cached) may refuse the plant, and must not run in the loop.
+Cost: built from a stored realisation (:mod:`pservo.controllers.realisation`,
+what :func:`pservo.controllers.load_controller` does for a controller file
+with a matching ``[realisation]``), construction reads coefficients and
+designs nothing. Built from parameters alone (the tuner's candidates), the
+operator coefficients are designed on first use and cached per (order, ts,
+implementation), so changing gains never redesigns; a controller whose
+implementation names ``loop_plant`` is then built at once: the loop redesign
+(:mod:`pservo.controllers.redesign`, one gain trim on every term, seconds,
+cached) may refuse the plant, and must not run in the loop. ``update`` costs
+a fixed number of float operations.
 """
 
 from __future__ import annotations
