@@ -169,7 +169,7 @@ def report_figures(paths, out_dir, fits: dict | None = None) -> list[Path]:
     ``fits``: run path -> fit results already made (pservo.analysis.fit.fit_run),
     used instead of fitting again. Identification runs that cannot be fitted
     (interrupted, too short) are skipped."""
-    from pservo.analysis.fit import fit_run, fo_response, int_response
+    # pservo.analysis.fit (scipy.signal, scipy.optimize) only for identification runs (start-up, issue 12)
     from pservo.errors import PservoError
     from pservo.store.runfile import open_run
 
@@ -187,6 +187,8 @@ def report_figures(paths, out_dir, fits: dict | None = None) -> list[Path]:
         elif record.kind == "warmup" and len(record.signals.get("t", ())) > 1:
             written.append(warmup_figure(record, out_dir / f"{stem}-moves.png"))
         elif record.kind == "identify-step":
+            from pservo.analysis.fit import fit_run
+
             done = {f.method: f for f in (fits or {}).get(Path(p), [])}
             try:
                 res = done.get("tf3") or fit_run(record, "tf3")
@@ -196,6 +198,8 @@ def report_figures(paths, out_dir, fits: dict | None = None) -> list[Path]:
             written.append(step_fit_figure(e["t"], e["reference"], e["position"], e["yhat"], res.fit_percent,
                                            res.expression, out_dir / f"{stem}-step-fit.png"))
         elif record.kind == "identify-dft":
+            from pservo.analysis.fit import fit_run, fo_response, int_response
+
             done = {f.method: f for f in (fits or {}).get(Path(p), [])}
             try:
                 fi = done.get("int") or fit_run(record, "int")
