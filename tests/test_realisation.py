@@ -243,3 +243,48 @@ def test_files_pservo_writes_carry_their_realisation(tmp_path):
         back = load_controller(str(path))
     assert back.params == params and back.realisation.source == "stored"
     assert back.realisation.operators == design(params).operators
+
+
+def test_validation_imports_none_of_the_design_code():
+    code = (
+        "import sys\n"
+        "from pservo.controllers.params import ControllerParams\n"
+        "ControllerParams.from_dict({'type': 'fopid', 'kp': 1.0, 'ki': 1.0, 'kd': 0.1, 'lam': 0.5, 'mu': 0.5,\n"
+        "    'implementation': {'loop_plant': '1/(s*(0.1*s+1))'}}).check()\n"
+        "print(sorted(m for m in ('pservo.controllers.redesign', 'pservo.controllers.realise',\n"
+        "    'pservo.controllers.sumofpowers', 'pservo.fractional.approx', 'scipy') if m in sys.modules))\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "[]"
+    # and params.py names none of them, at any level (no import cycle through the design code)
+    import ast
+
+    import pservo.controllers.params as params_module
+
+    tree = ast.parse(Path(params_module.__file__).read_text())
+    imported = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
+    imported |= {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+    assert not {m for m in imported if m and m.startswith("pservo.controllers")}, imported
+
+
+@pytest.mark.parametrize(
+    "line, message",
+    [
+        ("kp = inf", "controller kp must be a finite number"),
+        ("kp = nan", "controller kp must be a finite number"),
+        ("kp = 1e13", "controller kp must be in [-1e+12, 1e+12]"),
+        ("ts = 1e-6", "sample time ts (s) must be in [1e-05, 0.1]"),
+        ("ts = 0.5", "sample time ts (s) must be in [1e-05, 0.1]"),
+        ("u_max = -inf", "controller u_max must be a finite number"),
+    ],
+)
+def test_controller_file_numbers_must_be_finite_and_in_range(tmp_path, line, message):
+    key = line.split(" = ")[0]
+    text = "\n".join(l for l in calibration("laski/fopid-study.toml").read_text().splitlines()
+                     if not l.startswith(f"{key} = "))
+    path = tmp_path / "c.toml"
+    path.write_text(line + "\n" + text)
+    with pytest.raises(BadInput, match=r"^controller file .*c\.toml: ") as exc:
+        load_controller(str(path))
+    assert message in str(exc.value)

@@ -10,6 +10,7 @@ sum of terms k*s^a (``"4"`` is a P controller,
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from pservo.controllers.base import Controller
 from pservo.controllers.params import (
@@ -20,8 +21,20 @@ from pservo.controllers.params import (
     params_from_terms,
     save_controller_params,
 )
-from pservo.controllers.sumofpowers import SumOfPowersController
 from pservo.errors import BadInput
+
+if TYPE_CHECKING:
+    from pservo.controllers.sumofpowers import SumOfPowersController
+
+
+def __getattr__(name: str):
+    # the real-time controller on first use: ``import pservo.controllers.params`` (validation)
+    # loads none of the realisation code
+    if name == "SumOfPowersController":
+        from pservo.controllers.sumofpowers import SumOfPowersController
+
+        return SumOfPowersController
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 #: Names that mean the paper's controllers.
 SHIPPED_CONTROLLERS = {
@@ -35,6 +48,8 @@ SHIPPED_CONTROLLERS = {
 
 def controller_from_params(params: ControllerParams) -> SumOfPowersController:
     """A controller from parameters (fast: the filters are designed on first use, cached)."""
+    from pservo.controllers.sumofpowers import SumOfPowersController
+
     return SumOfPowersController(params)
 
 
@@ -85,6 +100,7 @@ def load_controller(spec: str, ts: float | None = None, cache: bool = True) -> S
     (:mod:`pservo.controllers.realisation`). ``controller.realisation.source``
     is "stored", "cached" or "designed"."""
     from pservo.controllers.realisation import realise
+    from pservo.controllers.sumofpowers import SumOfPowersController
 
     params, stored, where, override = _resolve(spec, ts)
     return SumOfPowersController(params, realise(params, stored, where, cache=cache, spec=spec.strip(), ts=override))
@@ -98,6 +114,7 @@ def design_controller_file(spec: str, out, ts: float | None = None) -> tuple[Sum
     import time
 
     from pservo.controllers.realisation import controller_file_text, design
+    from pservo.controllers.sumofpowers import SumOfPowersController
     from pservo.paths import calibration
 
     params = _resolve(spec, ts)[0]
