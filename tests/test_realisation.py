@@ -177,7 +177,7 @@ def test_an_expression_or_another_ts_is_designed_with_a_note():
     with pytest.warns(RealisationNote) as notes:
         c = load_controller("fopid-study", ts=5e-4, cache=False)
     assert notes[0].message.reason == "stale" and c.ts == 5e-4
-    assert "pservo design fopid-study --ts 0.0005 -o fopid-study.toml" in notes[0].message.hint
+    assert "pservo design fopid-study --ts 0.0005 -o fopid-study-0.0005s.toml" in notes[0].message.hint
 
 
 def test_a_closed_form_design_needs_no_note():

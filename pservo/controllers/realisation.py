@@ -70,8 +70,11 @@ class RealisationNote(PservoNote):
         super().__init__(message)
         self.reason, self.seconds, self.cache_path, self.spec, self.ts = reason, seconds, cache_path, spec, ts
         if spec:
-            target = spec if spec.endswith(".toml") else ("controller.toml" if any(ch in spec for ch in "*+/^ ") or
-                                                          spec.replace(".", "").isdigit() else f"{spec}.toml")
+            expression = not spec.endswith(".toml") and (any(ch in spec for ch in "*+/^ ") or
+                                                         spec.replace(".", "").isdigit())
+            stem = "controller" if expression else (spec[: -len(".toml")] if spec.endswith(".toml") else spec)
+            # another sample time: a file of its own (in place would change the file's ts)
+            target = f"{stem}-{ts:g}s.toml" if ts is not None else f"{stem}.toml"
             ts_opt = f" --ts {ts:g}" if ts is not None else ""
             self.hint = f"store it in a controller file: pservo design {spec}{ts_opt} -o {target}"
 
