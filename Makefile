@@ -13,6 +13,8 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test]'
+	$(PY) -m pservo.devices.sim.aot   # the sim kernel ahead of time (start-up); on failure numba is used
+	$(PY) -m compileall -q pservo     # byte code now: also where PYTHONDONTWRITEBYTECODE is set
 	touch $(STAMP)
 
 test: $(STAMP)
@@ -29,4 +31,4 @@ bench: $(STAMP)
 	@for f in bench/*.py; do echo "== $$f"; $(PY) $$f || exit 1; done
 
 clean:
-	rm -rf $(VENV) runs build dist .pytest_cache
+	rm -rf $(VENV) runs build dist .pytest_cache pservo/devices/sim/_kernel_aot*

@@ -11,8 +11,8 @@ import math
 from pathlib import Path
 
 import click
-from rich.table import Table
-from rich.text import Text
+
+# rich's tables are imported by the commands that print them (start-up, issue 12)
 
 from pservo.cli.context import AppContext, plain
 from pservo.errors import BadInput
@@ -42,6 +42,8 @@ def fit_cmd(app: AppContext, run, method, delay, min_snr, weighting, output, plo
     """Fit a model to an identification run; write a model file, print the parameters
     with their sigmas, fit %, J and how far the model is from the record."""
     from pservo.analysis.fit import delay_asked, fit_run_file
+
+    from rich.table import Table
 
     if method == "tf3" and (delay or plot):
         raise BadInput(f"{'--delay' if delay else '--plot'} applies to the frequency models int and fo, not tf3")
@@ -126,6 +128,8 @@ def tune_cmd(app: AppContext, model, controller, output, map_file, map_points, t
              robust_spec, percentile, protocol):
     """Tune a PID or PI^lambda D^mu on a model (valve -> position) for minimum ISE (or --criterion),
     on the model or, with --robust, over a population of models."""
+    from rich.table import Table
+
     from pservo.analysis.tune import TRACK_REFS, optimum_spread, tune_model
     from pservo.store.modelfile import resolve_model
 
@@ -190,6 +194,8 @@ def tune_cmd(app: AppContext, model, controller, output, map_file, map_points, t
 
 
 def _robust_table(app: AppContext, result, crit: str, percentile: float, ms_max: float) -> None:
+    from rich.table import Table
+
     nominal = result.nominal
     t = Table(title=f"nominal and robust gains (robust: minimum p{percentile:g} of {crit} over the population; "
                     f"Ms <= {ms_max:g} on the model)", header_style="bold")
@@ -214,6 +220,9 @@ def _robust_table(app: AppContext, result, crit: str, percentile: float, ms_max:
 @click.pass_obj
 def report_cmd(app: AppContext, runs, fmt, figures):
     """Tables of runs in the paper's Table 1 layout (ISE per reference and controller)."""
+    from rich.table import Table
+    from rich.text import Text
+
     from pservo.analysis import report
     from pservo.cli.sweep_tools import report_sweeps
 
