@@ -22,6 +22,7 @@ from pservo.controllers.params import (
     save_controller_params,
 )
 from pservo.errors import BadInput
+from pservo.store.schema import is_file
 
 if TYPE_CHECKING:
     from pservo.controllers.sumofpowers import SumOfPowersController
@@ -64,7 +65,7 @@ def _resolve(spec: str, ts: float | None) -> tuple[ControllerParams, dict | None
         raise BadInput("controller must be pid, fopid, a controller file or an expression such as \"4\"")
     text = spec.strip()
     stored = None
-    if text in SHIPPED_CONTROLLERS or text.endswith(".toml") or Path(text).is_file():
+    if text in SHIPPED_CONTROLLERS or text.endswith(".toml") or is_file(text):
         path = calibration(SHIPPED_CONTROLLERS[text]) if text in SHIPPED_CONTROLLERS else Path(text)
         where = f"controller file {path}"
         data = read_toml(path, "controller")
@@ -120,7 +121,7 @@ def design_controller_file(spec: str, out, ts: float | None = None) -> tuple[Sum
     params = _resolve(spec, ts)[0]
     text = spec.strip()
     source = None
-    if text in SHIPPED_CONTROLLERS or text.endswith(".toml") or Path(text).is_file():
+    if text in SHIPPED_CONTROLLERS or text.endswith(".toml") or is_file(text):
         path = calibration(SHIPPED_CONTROLLERS[text]) if text in SHIPPED_CONTROLLERS else Path(text)
         try:
             source = path.read_text(encoding="utf-8")

@@ -37,6 +37,33 @@ from pathlib import Path
 
 from pservo.errors import BadInput
 from pservo.fractional import FOTF
+from pservo.store.schema import Num
+
+#: the stated range and unit of every number of a controller file (pservo.store.schema);
+#: the checks below add those between keys (lam, mu in (0, 2) for fopid, u_min < u_max, ...)
+GAIN_RANGE = 1e6
+RANGES = {
+    "kp": Num("V/m", -GAIN_RANGE, GAIN_RANGE),
+    "ki": Num("V/(m s^lam)", -GAIN_RANGE, GAIN_RANGE),
+    "kd": Num("V s^mu/m", -GAIN_RANGE, GAIN_RANGE),
+    "lam": Num("", -2.0, 2.0),
+    "mu": Num("", -2.0, 2.0),
+    "ts": Num("s", 1e-5, 0.1, why="the sample time must be 10 us .. 100 ms"),
+    "u_min": Num("V", -15.0, 15.0),
+    "u_max": Num("V", -15.0, 15.0),
+}
+IMPLEMENTATION_RANGES = {
+    "w_low": Num("rad/s", 0.0, 1e7, low_open=True),
+    "w_high": Num("rad/s", 0.0, 1e7, low_open=True),
+    "derivative_filter": Num("rad/s", 0.0, 1e7),
+    "high_gain_cap": Num("", 1.0, 1e6),
+    "tolerance_db": Num("dB", 0.0, 60.0),
+    "tolerance_deg": Num("deg", 0.0, 180.0),
+    "loop_tolerance_db": Num("dB", 0.0, 60.0),
+    "loop_t_end": Num("s", 0.0, 100.0, low_open=True),
+    "order": Num("", 1, 100_000, integer=True),
+    "memory": Num("samples", 0, 100_000, integer=True),
+}
 
 DEFAULT_TS = 1e-3  #: s
 #: Sample times a controller file may give (s): the runner's range (pservo.protocols.files.TS_RANGE).
@@ -285,6 +312,9 @@ class ControllerParams:
         bad = sorted(set(impl_data) - impl_known)
         if bad:
             raise BadInput(f"{source}: unknown [implementation] key(s) {', '.join(bad)}")
+        for name, spec in IMPLEMENTATION_RANGES.items():  # a file's numbers: finite, in range
+            if name in impl_data:
+                spec.check(impl_data[name], name, f"{source} [implementation]")
         impl_values = dict(impl_data)
         for name in FLOAT_KEYS:
             if isinstance(impl_values.get(name), int) and not isinstance(impl_values.get(name), bool):
@@ -294,7 +324,7 @@ class ControllerParams:
         for k, v in values.items():
             if isinstance(v, bool) or not isinstance(v, (int, float)):
                 raise BadInput(f"{source}: {k} must be a number, got {v!r}")
-            values[k] = float(v)
+            values[k] = float(RANGES[k].check(v, k, source))
         terms: tuple = ()
         if kind == "terms" and "terms" in data:
             raw = data["terms"]
@@ -303,7 +333,8 @@ class ControllerParams:
                 for t in raw
             ):
                 raise BadInput(f"{source}: 'terms' must be a list of [k, a] number pairs")
-            terms = tuple((float(k), float(a)) for k, a in raw)
+            terms = tuple((RANGES["kp"].check(k, "terms gain", source), Num("").check(a, "terms order", source))
+                          for k, a in raw)
         elif "terms" in data:
             raise BadInput(f"{source}: 'terms' is only for type \"terms\"")
         if kind == "terms" and any(k in data for k in ("kp", "ki", "kd", "lam", "mu")):
@@ -318,6 +349,7 @@ class ControllerParams:
                 f"a {kind} controller needs {', '.join(REQUIRED_KEYS[kind])}"
                 + (" (write a zero gain as 0)" if kind != "terms" else "")
             )
+        # (the ranges are the file's: the library may go beyond, e.g. redesign.py's unclamped u_min/u_max)
         params = cls(
             type=kind,
             terms=terms,
