@@ -53,6 +53,9 @@ def test_shipped_realisation_equals_a_fresh_design(name):
         assert np.allclose(s.r, f.r, rtol=1e-12, atol=1e-15) and np.allclose(s.c, f.c, rtol=1e-12, atol=0)
     assert stored.max_mag_db == pytest.approx(fresh.max_mag_db, rel=1e-9)
     assert stored.max_phase_deg == pytest.approx(fresh.max_phase_deg, rel=1e-9)
+    if fresh.loop_match is not None:  # diagnostics of the loop match (the ideal loop's step response)
+        for name in ("gap_max_before", "gap_max_after", "gap_l2_before", "gap_l2_after"):
+            assert getattr(stored.loop_match, name) == pytest.approx(getattr(fresh.loop_match, name), rel=1e-9)
 
 
 def _forbid_optimising(monkeypatch):
@@ -271,15 +274,16 @@ def test_validation_imports_none_of_the_design_code():
 @pytest.mark.parametrize(
     "line, message",
     [
-        ("kp = inf", "controller kp must be a finite number"),
-        ("kp = nan", "controller kp must be a finite number"),
-        ("kp = 1e13", "controller kp must be in [-1e+12, 1e+12]"),
-        ("ts = 1e-6", "sample time ts (s) must be in [1e-05, 0.1]"),
-        ("ts = 0.5", "sample time ts (s) must be in [1e-05, 0.1]"),
-        ("u_max = -inf", "controller u_max must be a finite number"),
+        ("kp = inf", "not a finite number"),
+        ("kp = nan", "not a finite number"),
+        ("kp = 1e13", "out of range"),
+        ("ts = 1e-6", "out of range"),
+        ("ts = 0.5", "out of range"),
+        ("u_max = -inf", "not a finite number"),
     ],
 )
 def test_controller_file_numbers_must_be_finite_and_in_range(tmp_path, line, message):
+    """(The messages are the shared input schema's, pservo.store.schema, since it landed.)"""
     key = line.split(" = ")[0]
     text = "\n".join(l for l in calibration("laski/fopid-study.toml").read_text().splitlines()
                      if not l.startswith(f"{key} = "))
@@ -287,4 +291,4 @@ def test_controller_file_numbers_must_be_finite_and_in_range(tmp_path, line, mes
     path.write_text(line + "\n" + text)
     with pytest.raises(BadInput, match=r"^controller file .*c\.toml: ") as exc:
         load_controller(str(path))
-    assert message in str(exc.value)
+    assert f"{key} = " in str(exc.value) and message in str(exc.value)

@@ -72,6 +72,8 @@ def _is_controller_spec(spec: str) -> bool:
 def _finite(values, what: str, hint: str = "") -> None:
     """BadInput if a computed response is not finite (coefficients or orders so
     extreme that float64 overflows): printing nan or inf is no result."""
+    import numpy as np
+
     bad = ~np.isfinite(np.asarray(values, dtype=float))
     if bad.any():
         raise BadInput(f"{what} is not finite at {int(bad.sum())} of {bad.size} points: it overflows float64{hint}")
