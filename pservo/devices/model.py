@@ -89,7 +89,7 @@ class _RationalZOH:
         self._d_samples = int(math.floor(delay + 1e-9))
         frac = max(0.0, delay - self._d_samples)
         if frac > 1e-9:
-            g_rest = scipy.linalg.expm(aug * (1.0 - frac) * ts)[:n, n]  # G((1-f) ts)
+            g_rest = expm(aug * (1.0 - frac) * ts)[:n, n]  # G((1-f) ts)
             self._b_late, self._b_now = self._bd - g_rest, g_rest
         else:
             self._b_late, self._b_now = np.zeros(n), self._bd
