@@ -24,6 +24,9 @@ from pservo.protocols import TRACK_REFS
 from pservo.protocols.files import TS_RANGE
 from pservo.runner import RunResult, run_identify, run_track, run_warmup
 
+#: the longest --duration (s): endurance tests; the samples stream to the run file
+MAX_DURATION_S = 86400.0
+
 #: exit status of an aborted run (128 + SIGINT, the shell's convention for Ctrl-C)
 EXIT_ABORTED = 130
 
@@ -122,6 +125,12 @@ def _report(app: AppContext, result: RunResult, extra_rows=()) -> None:
 
 
 def _finish(app: AppContext, result: RunResult, extra_rows=()) -> None:
+    if result.storage_fault:
+        # The run file could take no more (disk full, a failed write, removed): one line
+        # naming the file and the cause; the valve was centred before anything else.
+        if result.path.exists():
+            app.out.print(str(result.path))
+        raise RunFailed(f"run stopped: {result.reason}")
     _report(app, result, extra_rows)
     app.out.print(str(result.path))
     if result.status == "failed":
@@ -226,7 +235,8 @@ def identify_dft_cmd(app: AppContext, ts, protocol, amplitude, period, m):
 @click.option("--amplitude", type=float, help="Amplitude (m).")
 @click.option("--offset", type=float, help="Centre position (m).")
 @click.option("--frequency", type=click.FloatRange(min=0, min_open=True), help="Frequency (Hz, sine).")
-@click.option("--duration", type=click.FloatRange(min=0, min_open=True, max=3600), help="Test duration (s).")
+@click.option("--duration", type=click.FloatRange(min=0, min_open=True, max=MAX_DURATION_S),
+              help="Test duration (s), up to 24 h.")
 @_ts_option
 @_protocol_option
 @click.pass_obj

@@ -61,6 +61,12 @@ class Device(ABC):
         """The latest sensor values."""
         return self._read()
 
+    def read_values(self) -> tuple[float, float, float, float]:
+        """The latest sensor values as (position, p1, p2, age): :meth:`read`
+        without a Sample object (the runner's loop calls this every sample)."""
+        s = self._read()
+        return s.position, s.p1, s.p2, s.age
+
     def command(self, valve_v: float) -> float:
         """Command the valve (absolute V); clamped to the valve range, NaN -> centre.
         Returns the command actually sent."""

@@ -245,7 +245,7 @@ def track_plan(proto: ProtocolFile, ref: str, *, controller: str | None = None, 
     where = f"track {ref}"
     off = number(table, "offset_m", where)
     amp = number(table, "amplitude_m", where)
-    dur = number(table, "duration_s", where, low=0.0, low_open=True, high=3600.0)
+    dur = number(table, "duration_s", where, low=0.0, low_open=True, high=86400.0)  # 24 h: endurance tests
     n = signals.whole_samples(dur, ts, "duration_s") + 1
     if n < 3:
         raise BadInput(f"{where}: duration {dur} s is under two samples of {ts} s")

@@ -2,19 +2,30 @@
 
 Each tick k (t_k = k ts): wait for the tick's deadline (wall clock) or not
 (virtual clock); read the sensors; check safety; the controller's output u
-(V relative to centre); command the valve at centre + u; record
-(t, reference, position, valve actually sent, p1, p2, lateness); on a
-virtual-clock device advance it by ts. The record goes into one
-preallocated array; a block of at most 0.2 s of run time is written and
-flushed to the run file as soon as it is full, right after the valve
-command (in the tick's slack); a paced loop spreads that write over the next
-few ticks, one dataset per tick. Events are written with the blocks.
+(V relative to centre); command the valve at centre + u; record (position,
+valve actually sent, p1, p2, lateness; t and the reference are the plan's);
+on a virtual-clock device advance it by ts.
+
+Memory does not grow with the run: the samples go into a block of at most
+0.2 s of run time, which is written and flushed to the run file as soon as it
+is full (right after the valve command, in the tick's slack; a paced loop
+spreads that write over the next few ticks, one dataset per tick), with the
+events; the metrics are summed block by block (:class:`_Metrics`). Each
+block is one chunk of every signal, written once (compression then never
+rewrites a chunk).
+
+Storage faults: after each block the run file checks that it can take more
+(:meth:`RunFile.check_storage`: a failed write, the disk about to fill, the
+file removed). If not, the loop stops at the end of that sample exactly as
+for a safety stop: status ``failed``, the reason naming the file and the
+cause. The valve is centred before anything else is written.
 
 Every way out goes through :func:`_stop`: valve to centre, a last sample
 recording the centring command, the rest of the data, the stop event, the
 metrics, the file closed with its status and reason. A second interrupt
 during it (:class:`HurryStop`) cuts it short but still centres the valve and
-closes the file.
+closes the file. The loop's hooks (:class:`LoopHooks`): ``on_block`` after
+each block is written (cheap, run in the loop's thread).
 """
 
 from __future__ import annotations
@@ -29,14 +40,14 @@ from typing import Callable
 
 import numpy as np
 
-from pservo.analysis.metrics import error_metrics, lateness_stats
+from pservo.analysis.metrics import lateness_stats
 from pservo.controllers.base import Controller
 from pservo.devices.base import Device
 from pservo.protocols.plans import Plan
 from pservo.runner.clock import DeadlineClock, VirtualClock, low_timer_slack
 from pservo.runner.safety import SafetyMonitor, SafetyStop
 from pservo.runner.stopping import HurryStop, StopRequest
-from pservo.store.runfile import SIGNALS, RunFile, iso_utc
+from pservo.store.runfile import SIGNALS, RunFile, StorageFault, iso_utc
 
 #: longest stretch of run time between two writes to the file (s), design.md
 FLUSH_EVERY_S = 0.2
@@ -47,8 +58,16 @@ STEPPED_WRITE_MAX_TS = 5e-3
 WRITE_STEPS = len(SIGNALS) + 4  # the signals, the three event fields, the flush
 #: saturation events recorded at most (the count is in the summary)
 MAX_SATURATION_EVENTS = 50
+#: paced lateness values kept exactly for the percentiles; beyond, a 0.1 us histogram
+EXACT_LATENESS = 2_000_000
 
 T, REF, POS, VALVE, P1, P2, LATE = range(len(SIGNALS))
+
+
+def block_samples(ts: float, paced: bool) -> int:
+    """Samples per block (and per chunk of the run file) of a loop at ``ts``."""
+    stepped = paced and ts <= STEPPED_WRITE_MAX_TS
+    return max(1, int(FLUSH_EVERY_S / ts + 1e-9) - (WRITE_STEPS if stepped else 0))
 
 
 @dataclass
@@ -69,10 +88,106 @@ class LoopOutcome:
     status: str  #: complete, aborted, failed
     reason: str
     samples: int  #: samples recorded, the final centring sample included
-    data: np.ndarray  #: (7, samples) in SIGNALS order
+    watched: dict = field(default_factory=dict)  #: sample index -> its 7 values (SIGNALS order), for ``watch``
     metrics: dict = field(default_factory=dict)
     saturated_samples: int = 0
     extra: dict = field(default_factory=dict)  #: root attributes added by ``finish``
+    storage_fault: str = ""  #: why the run file could take no more ("" if it could)
+
+
+class _Metrics:
+    """The error metrics (ISE, IAE, ITAE, max |e|) of the test window [i0, i1)
+    and the lateness statistics, summed block by block in bounded memory.
+
+    Same definitions as :func:`pservo.analysis.metrics.error_metrics` (the
+    trapezoidal rule over the finite samples, ITAE from the first one): the
+    block boundary is bridged by the last finite sample of the block before.
+    Lateness: every finite value is kept up to :data:`EXACT_LATENESS` values
+    (exact percentiles); past that, a histogram of 0.1 us bins (percentiles to
+    0.1 us, the maximum and the overrun count exact)."""
+
+    def __init__(self, test: tuple[int, int], ts: float):
+        self.i0, self.i1 = test
+        self.ts = ts
+        self.ise = self.iae = self.itae = 0.0
+        self.max_abs = -math.inf
+        self.t0 = math.nan  # first finite sample's time
+        self.last: tuple[float, float] | None = None  # (t, e) of the last finite sample so far
+        self.late: list[np.ndarray] = []
+        self.n_late = 0
+        self.hist: dict[int, int] | None = None
+        self.late_max = -math.inf
+        self.overruns = 0
+
+    def add(self, k0: int, block: np.ndarray) -> None:
+        n = block.shape[1]
+        a, b = max(self.i0, k0), min(self.i1, k0 + n)
+        if a < b:
+            t = block[T, a - k0:b - k0]
+            e = block[REF, a - k0:b - k0] - block[POS, a - k0:b - k0]
+            keep = np.isfinite(e) & np.isfinite(t)
+            t, e = t[keep], e[keep]
+            if t.size:
+                if self.last is None:
+                    self.t0 = float(t[0])
+                else:
+                    t = np.concatenate([[self.last[0]], t])
+                    e = np.concatenate([[self.last[1]], e])
+                self.last = (float(t[-1]), float(e[-1]))
+                if t.size > 1:
+                    dt = np.diff(t)
+                    ae = np.abs(e)
+                    self.ise += float(np.sum(0.5 * (e[1:] ** 2 + e[:-1] ** 2) * dt))
+                    self.iae += float(np.sum(0.5 * (ae[1:] + ae[:-1]) * dt))
+                    w = (t - self.t0) * ae
+                    self.itae += float(np.sum(0.5 * (w[1:] + w[:-1]) * dt))
+                self.max_abs = max(self.max_abs, float(np.max(np.abs(e))))
+        late = block[LATE]
+        late = late[np.isfinite(late)]
+        if late.size:
+            self.late_max = max(self.late_max, float(late.max()))
+            self.overruns += int(np.count_nonzero(late >= self.ts))
+            if self.hist is None and self.n_late + late.size <= EXACT_LATENESS:
+                self.late.append(late.copy())
+                self.n_late += late.size
+            else:
+                if self.hist is None:
+                    self.hist = {}
+                    for part in self.late:
+                        self._bin(part)
+                    self.late = []
+                self._bin(late)
+                self.n_late += late.size
+
+    def _bin(self, late: np.ndarray) -> None:
+        bins, counts = np.unique(np.floor(late * 1e7).astype(np.int64), return_counts=True)
+        for b, c in zip(bins.tolist(), counts.tolist()):
+            self.hist[b] = self.hist.get(b, 0) + c
+
+    def result(self) -> dict:
+        out = {"ise": self.ise, "iae": self.iae, "itae": self.itae,
+               "max_abs_error": self.max_abs if self.last is not None else math.nan}
+        if self.hist is None:
+            out.update(lateness_stats(np.concatenate(self.late) if self.late else np.empty(0), self.ts))
+            return out
+        bins = np.array(sorted(self.hist), dtype=np.int64)
+        cum = np.cumsum([self.hist[b] for b in bins.tolist()])
+
+        def pct(q: float) -> float:  # the bin holding order statistic q (n - 1), at its centre
+            i = int(np.searchsorted(cum, q / 100.0 * (self.n_late - 1), side="right"))
+            return (float(bins[min(i, bins.size - 1)]) + 0.5) * 1e-7
+
+        out.update(lateness_p50=pct(50.0), lateness_p99=pct(99.0), lateness_max=self.late_max,
+                   overruns=self.overruns)
+        return out
+
+
+@dataclass
+class LoopHooks:
+    """Optional calls from the loop (each must be cheap: it runs in the loop's thread)."""
+
+    #: after each block is in the file: (k0, block (7, n) in SIGNALS order, events of the block)
+    on_block: Callable[[int, np.ndarray, list], None] | None = None
 
 
 def run_loop(
@@ -85,38 +200,57 @@ def run_loop(
     *,
     paced: bool = False,
     progress: Callable[[Progress], None] | None = None,
-    finish: Callable[[Plan, np.ndarray], dict] | None = None,
+    finish: Callable[[Plan, dict], dict] | None = None,
+    watch=(),
+    hooks: LoopHooks | None = None,
 ) -> LoopOutcome:
     """Execute ``plan``; always leaves the valve at centre and ``runfile`` closed.
 
-    ``finish(plan, data)`` (optional) returns extra root attributes computed
-    from the recorded data (e.g. the warm-up's final error per move)."""
+    ``watch``: sample indices whose values the outcome keeps (``watched``);
+    ``finish(plan, watched)`` (optional) returns extra root attributes (e.g. the
+    warm-up's final error per move)."""
     ts = plan.ts
     n = plan.n
     reference = plan.reference
     centre = device.valve.centre_v
+    u_min, u_max = controller.u_min, controller.u_max
     clock = DeadlineClock(ts) if paced else VirtualClock()
     # A paced loop writes a block in steps, one per tick (RunFile.stage), so the
     # block is shortened by those ticks to stay within FLUSH_EVERY_S; with a
     # long sample time the slack holds the whole write at once.
     stepped = paced and ts <= STEPPED_WRITE_MAX_TS
-    block = max(1, int(FLUSH_EVERY_S / ts + 1e-9) - (WRITE_STEPS if stepped else 0))
-    events: list[tuple[float, str, str]] = []  # written with the next block
-    data = np.full((len(SIGNALS), n + 1), np.nan)  # +1: the final centring sample
+    block = block_samples(ts, paced)
+    hooks = hooks or LoopHooks()
+    state = _State(plan, block, watch, paced)
     marks: dict[int, list[tuple[str, str]]] = {}
     for phase in plan.phases:
         marks.setdefault(phase.start, []).append(("phase", phase.name))
     for k, code, text in plan.marks:
         marks.setdefault(k, []).append((code, text))
+    mark_at = sorted(marks)
+    mark_at.append(n + 1)  # a sentinel past the end
+    mark_i = 0
+    next_mark = mark_at[0]
 
     status, reason = "complete", ""
-    recorded = 0  # samples in `data`
-    written = 0  # samples staged for the file
     saturated = 0
     sat_events = 0
     in_sat = False
     last_valve = centre
     hurry = False
+    events = state.events
+    rec = state.rec  # position, valve, p1, p2, lateness of each sample of the block, flat
+    extend = rec.extend
+    # the per-sample calls, bound once (the tick's own cost is the point on a simulator)
+    read = device.read_values
+    command = device.command
+    advance = device.advance if device.virtual_clock else None
+    update = controller.update
+    stuck = monitor.stuck.update
+    check = monitor.check_values
+    lim = monitor.limits
+    lo, hi, max_err, watchdog = lim.position_min_m, lim.position_max_m, lim.max_error_m, lim.watchdog_s
+    wait = clock.wait
     gc_was_enabled = gc.isenabled()
     try:
         controller.reset(measurement=device.read().position, output=0.0)
@@ -125,45 +259,44 @@ def run_loop(
             gc.disable()  # a collection in the loop costs milliseconds
         with low_timer_slack() if paced else nullcontext():  # sleeps end closer to when asked
             for k in range(n):
-                late = clock.wait(k) if k else math.nan
-                t = k * ts
-                if k in marks:
+                late = wait(k) if (paced and k) else math.nan
+                if k == next_mark:
+                    t = k * ts
                     events.extend((t, code, text) for code, text in marks[k])
-                s = device.read()
+                    mark_i += 1
+                    next_mark = mark_at[mark_i]
+                x, p1, p2, age = read()
                 r = reference[k]
-                monitor.check(s, r, last_valve)
-                u = controller.update(r, s.position)
-                if not math.isfinite(u):
+                # The safety checks (SafetyMonitor.check_values): the full check runs, and
+                # decides, whenever this shortcut for "all fine" does not hold.
+                if not (x - x == 0.0 and age <= watchdog and lo <= x <= hi and -max_err <= r - x <= max_err):
+                    check(x, age, r)
+                stuck_reason = stuck(x, last_valve)
+                if stuck_reason is not None:
+                    raise SafetyStop(stuck_reason)
+                u = update(r, x)
+                if u - u != 0.0:  # NaN or infinite
                     raise SafetyStop(f"the controller's output is not finite ({u!r})")
-                v = device.command(centre + u)
+                v = command(centre + u)
                 last_valve = v
-                col = data[:, k]
-                col[T] = t
-                col[REF] = r
-                col[POS] = s.position
-                col[VALVE] = v
-                col[P1] = s.p1
-                col[P2] = s.p2
-                col[LATE] = late
-                recorded = k + 1
-                sat = u <= controller.u_min or u >= controller.u_max or v != centre + u
-                if sat:
+                extend((x, v, p1, p2, late))
+                if u <= u_min or u >= u_max or v != centre + u:
                     saturated += 1
                     if not in_sat and sat_events < MAX_SATURATION_EVENTS:
                         sat_events += 1
-                        events.append((t, "saturation", f"valve command {centre + u:.3f} V saturated, sent {v:.3f} V"))
-                in_sat = sat
-                if recorded - written >= block and not runfile.pending:
-                    runfile.stage(data[:, written:recorded], events)
-                    events = []
-                    written = recorded
-                    if not stepped:
-                        runfile.write_all()
+                        events.append((k * ts, "saturation", f"valve command {centre + u:.3f} V saturated, sent {v:.3f} V"))
+                    in_sat = True
+                else:
+                    in_sat = False
+                if len(rec) >= 5 * block and not runfile.pending:
+                    state.write_block(runfile, stepped, hooks)
                     if progress is not None:
-                        progress(Progress(plan.phase_at(k), recorded, n, t, plan.duration_s, r - s.position, paced))
+                        progress(Progress(plan.phase_at(k), k + 1, n, k * ts, plan.duration_s, r - x, paced))
                 elif stepped and runfile.pending:
-                    runfile.write_step()
-                device.advance(ts)
+                    if runfile.write_step():
+                        runfile.check_storage()
+                if advance is not None:
+                    advance(ts)
                 if k == 0 and paced:
                     # The schedule starts after the first tick, whose first-time costs
                     # (JIT compilation, caches, the first file writes) are not the loop's,
@@ -176,7 +309,7 @@ def run_loop(
                 if stop.requested:
                     status, reason = "aborted", stop.reason
                     break
-    except SafetyStop as exc:
+    except (SafetyStop, StorageFault) as exc:
         status, reason = "failed", str(exc)
     except HurryStop as exc:
         status, reason, hurry = "aborted", f"{stop.reason or 'interrupted'}; {exc}: orderly stop skipped", True
@@ -187,44 +320,94 @@ def run_loop(
     finally:
         if gc_was_enabled:
             gc.enable()
-    return _stop(plan, device, runfile, data, recorded, written, events, status, reason, hurry, saturated, finish)
+    return _stop(plan, device, runfile, state, status, reason, hurry, saturated, finish)
 
 
-def _stop(plan, device, runfile, data, k, written, events, status, reason, hurry, saturated, finish) -> LoopOutcome:
-    """The orderly stop (module docstring); ``k`` samples recorded, ``written`` in the file."""
+class _State:
+    """The block being recorded and what has been written (see the module docstring)."""
+
+    def __init__(self, plan: Plan, block: int, watch, paced: bool):
+        self.plan = plan
+        self.block = block
+        self.rec: list[float] = []
+        self.events: list[tuple[float, str, str]] = []  # written with the next block
+        self.written = 0  # samples handed to the file
+        self.metrics = _Metrics(plan.test, plan.ts)
+        self.watch = sorted(int(i) for i in watch)
+        self.watched: dict[int, np.ndarray] = {}
+        self.paced = paced
+
+    def take(self) -> np.ndarray:
+        """The samples recorded since the last block as a (7, n) block; the record emptied."""
+        k0 = self.written
+        m = len(self.rec) // 5
+        k1 = k0 + m
+        data = np.empty((len(SIGNALS), m))
+        data[T] = np.arange(k0, k1, dtype=np.float64) * self.plan.ts
+        data[REF] = self.plan.reference[k0:k1]
+        data[POS:] = np.array(self.rec, dtype=np.float64).reshape(m, 5).T
+        self.rec.clear()
+        return data
+
+    def note(self, k0: int, data: np.ndarray) -> None:
+        k1 = k0 + data.shape[1]
+        self.metrics.add(k0, data)
+        for i in self.watch:
+            if k0 <= i < k1:
+                self.watched[i] = data[:, i - k0].copy()
+
+    def write_block(self, runfile: RunFile, stepped: bool, hooks: LoopHooks) -> None:
+        k0 = self.written
+        data = self.take()
+        self.note(k0, data)
+        events = list(self.events)
+        self.events.clear()
+        runfile.stage(data, events)
+        self.written = k0 + data.shape[1]
+        if not stepped:
+            runfile.write_all()
+            runfile.check_storage()
+        if hooks.on_block is not None:
+            hooks.on_block(k0, data, events)
+
+
+def _stop(plan, device, runfile, state: _State, status, reason, hurry, saturated, finish) -> LoopOutcome:
+    """The orderly stop (module docstring)."""
     centre = device.valve.centre_v
-    centring_error = _centre(device)
+    centring_error = _centre(device)  # first: the valve before any file work
     if centring_error:
         status, reason = "failed", f"{reason}; {centring_error}" if reason else centring_error
-    outcome = LoopOutcome(status, reason, k, data[:, :k], {}, saturated)
+    outcome = LoopOutcome(status, reason, state.written + len(state.rec) // 5, {}, {}, saturated)
     try:
         if hurry:
             raise HurryStop()
         # The last sample records the centring command.
+        k = outcome.samples
         t = k * plan.ts
-        col = data[:, k]
-        col[T] = t
-        col[REF] = plan.reference[min(k, plan.n - 1)]
-        col[VALVE] = centre
         try:
-            s = device.read()
-            col[POS], col[P1], col[P2] = s.position, s.p1, s.p2
+            pos, p1, p2, _ = device.read_values()
         except Exception:
-            col[POS] = col[P1] = col[P2] = math.nan  # the device is gone
-        k += 1
-        outcome.samples, outcome.data = k, data[:, :k]
-        runfile.write_all()
-        runfile.stage(data[:, written:k], [*events, (t, "stop", f"{status}: {reason}" if reason else status)])
-        runfile.write_all()
-        i0, i1 = plan.test[0], min(plan.test[1], k)
-        window = data[:, i0:i1] if i1 > i0 else data[:, :0]
-        metrics = error_metrics(window[T], window[REF], window[POS])
-        metrics.update(lateness_stats(data[LATE, :k], plan.ts))
+            pos = p1 = p2 = math.nan  # the device is gone
+        stop_event = (t, "stop", f"{status}: {reason}" if reason else status)
+        k0 = state.written
+        data = state.take()
+        last = np.array([[t], [plan.reference[min(k, plan.n - 1)]], [pos], [centre], [p1], [p2], [math.nan]])
+        data = np.concatenate([data, last], axis=1)
+        outcome.samples = k + 1
+        state.note(k0, data)
+        if runfile.writable and not runfile.closed:
+            runfile.write_all()
+            runfile.stage(data, [*state.events, stop_event])
+            runfile.write_all()
+        state.written = k0 + data.shape[1]
+        metrics = state.metrics.result()
         outcome.metrics = metrics
-        runfile.set_metrics(metrics)
+        outcome.watched = state.watched
+        if runfile.writable:
+            runfile.set_metrics(metrics)
         if finish is not None:
-            outcome.extra = finish(plan, outcome.data) or {}
-            if outcome.extra:
+            outcome.extra = finish(plan, state.watched) or {}
+            if outcome.extra and runfile.writable:
                 runfile.set_attrs(**outcome.extra)
         runfile.close(status, reason)
     except HurryStop:
@@ -233,13 +416,18 @@ def _stop(plan, device, runfile, data, k, written, events, status, reason, hurry
             reason = f"{reason}; second interrupt: orderly stop skipped" if reason else "second interrupt: orderly stop skipped"
         outcome.reason = reason
         _close_quietly(runfile, status, reason)
-    except Exception as exc:  # the file could not be finished (disk full, ...): say so in it if possible
+    except Exception as exc:  # the file could not be finished: say so in it if possible
         _centre(device)
         status = "failed"
         reason = f"{reason}; finishing the run file failed: {type(exc).__name__}: {exc}" if reason else (
             f"finishing the run file failed: {type(exc).__name__}: {exc}")
         outcome.status, outcome.reason = status, reason
         _close_quietly(runfile, status, reason)
+    if runfile.fault:
+        outcome.storage_fault = runfile.fault
+        if runfile.fault not in outcome.reason:
+            outcome.status = "failed"
+            outcome.reason = f"{outcome.reason}; {runfile.fault}" if outcome.reason else runfile.fault
     return outcome
 
 

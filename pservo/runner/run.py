@@ -32,15 +32,16 @@ from pservo.controllers.base import Controller
 from pservo.devices.base import Device
 from pservo.errors import BadInput
 from pservo.protocols import Plan, dft_plan, load_protocol, step_plan, track_plan, warmup_plan
-from pservo.runner.loop import POS, REF, Progress, run_loop
+from pservo.runner.loop import MAX_SATURATION_EVENTS, POS, REF, Progress, block_samples, run_loop
 from pservo.runner.safety import SafetyMonitor, check_plan, check_start
 from pservo.runner.stopping import StopRequest, stop_on_signals
 from pservo.store.rigfile import Rig, resolve_rig
 from pservo.store.runfile import RunFile, ensure_runs_dir
 
 
-#: samples one run may record (7 float64 signals each: 280 MB), e.g. 83 min at 1 kHz
-MAX_SAMPLES = 5_000_000
+#: samples one run may record: 24 h at 10 kHz. The samples are streamed to the file
+#: (the loop keeps one block); the plan's reference (8 bytes a sample) is in memory.
+MAX_SAMPLES = 864_000_000
 
 
 @dataclass
@@ -51,6 +52,7 @@ class RunResult:
     reason: str
     metrics: dict = field(default_factory=dict)  #: ise, iae, itae, max_abs_error (test window), lateness_*, overruns
     summary: dict = field(default_factory=dict)  #: kind-specific (see each run function)
+    storage_fault: str = ""  #: why the run file could take no more data ("" if it could)
 
     @property
     def ok(self) -> bool:
@@ -105,11 +107,13 @@ def execute_plan(
     progress: Callable[[Progress], None] | None = None,
     command_line: str = "",
     controller: str | Controller | None = None,
-    finish: Callable[[Plan, np.ndarray], dict] | None = None,
+    finish: Callable[[Plan, dict], dict] | None = None,
+    watch: Callable[[Plan], list[int]] | None = None,
 ) -> RunResult:
     """Run a test plan (before its approach) and record it; see the module docstring.
 
-    ``controller``: a spec or a Controller; None: the plan's spec."""
+    ``controller``: a spec or a Controller; None: the plan's spec. ``watch(full)``:
+    the samples of the plan with its approach whose values ``finish(full, watched)`` needs."""
     seed = draw_seed() if seed is None else int(seed)
     runs_dir = ensure_runs_dir(runs_dir)
     control = _controller(plan.controller if controller is None else controller, plan.ts)
@@ -138,10 +142,13 @@ def execute_plan(
             check_plan(full.reference, rig.limits,
                        f"the {plan.kind} reference, with the approach to its start at {plan.start_m:.6g} m,")
             if full.n > MAX_SAMPLES:
-                raise BadInput(f"the run would record {full.n} samples, more than {MAX_SAMPLES} "
-                               f"(the loop keeps them in memory): shorten it or use a longer --ts")
+                raise BadInput(f"the run would record {full.n} samples, more than {MAX_SAMPLES}: "
+                               f"shorten it or use a longer --ts")
+            plan.reference = full.reference[full.n - plan.n:]  # one copy of the reference in memory, not two
+            paced = realtime or not dev.virtual_clock
             if stop.requested:  # interrupted while the device opened: nothing recorded, nothing moved
                 raise KeyboardInterrupt(stop.reason)
+            watch = watch(full) if watch is not None else ()
             runfile = RunFile.create(
                 runs_dir,
                 plan.kind,
@@ -152,10 +159,13 @@ def execute_plan(
                 seed=seed,
                 command_line=command_line,
                 attrs={**full.attrs, "ts": full.ts},
+                chunk=block_samples(full.ts, paced),
+                expected_samples=full.n + 1,
+                expected_events=len(full.marks) + len(full.phases) + MAX_SATURATION_EVENTS + 1,
             )
             monitor = SafetyMonitor(rig.limits, dev.valve.centre_v, full.ts)
-            paced = realtime or not dev.virtual_clock
-            outcome = run_loop(full, dev, control, runfile, monitor, stop, paced=paced, progress=progress, finish=finish)
+            outcome = run_loop(full, dev, control, runfile, monitor, stop, paced=paced, progress=progress,
+                               finish=finish, watch=watch)
             stop.done = True
         finally:
             if owned:
@@ -168,7 +178,8 @@ def execute_plan(
         "paced": paced,
         **outcome.extra,
     }
-    return RunResult(runfile.path, plan.kind, outcome.status, outcome.reason, outcome.metrics, summary)
+    return RunResult(runfile.path, plan.kind, outcome.status, outcome.reason, outcome.metrics, summary,
+                     outcome.storage_fault)
 
 
 # the three commands --------------------------------------------------------
@@ -191,13 +202,17 @@ def run_warmup(
     seed = draw_seed() if seed is None else int(seed)
     plan = warmup_plan(load_protocol(protocol, "warmup"), seed, moves=moves, ts=ts)
     return execute_plan(plan, device=device, rig_path=rig_path, runs_dir=runs_dir, seed=seed, realtime=realtime,
-                        progress=progress, command_line=command_line, finish=_final_errors)
+                        progress=progress, command_line=command_line, finish=_final_errors, watch=_move_ends)
 
 
-def _final_errors(plan: Plan, data: np.ndarray) -> dict:
+def _move_ends(plan: Plan) -> list[int]:
+    return [m["stop"] - 1 for m in plan.description["moves"]]
+
+
+def _final_errors(plan: Plan, watched: dict) -> dict:
     """reference - position (m) at the last sample of each recorded move."""
-    ends = [m["stop"] - 1 for m in plan.description["moves"] if m["stop"] - 1 < data.shape[1]]
-    return {"final_errors_m": [float(data[REF, i] - data[POS, i]) for i in ends]}
+    ends = [i for i in _move_ends(plan) if i in watched]
+    return {"final_errors_m": [float(watched[i][REF] - watched[i][POS]) for i in ends]}
 
 
 def run_identify(
@@ -230,7 +245,7 @@ def run_identify(
         raise BadInput(f"unknown identification {kind!r}; expected step or dft")
     key = "steps" if kind == "step" else "dft"
 
-    def finish(full: Plan, data: np.ndarray) -> dict:
+    def finish(full: Plan, watched: dict) -> dict:
         return {key: full.attrs[key]}
 
     result = execute_plan(plan, device=device, rig_path=rig_path, runs_dir=runs_dir, seed=seed, realtime=realtime,

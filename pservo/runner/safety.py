@@ -202,12 +202,20 @@ class SafetyMonitor:
 
     def check(self, sample: Sample, reference_m: float, last_valve_v: float) -> None:
         """Check one reading; ``last_valve_v`` the command in force while it was taken (absolute V)."""
-        x = sample.position
+        self.check_values(sample.position, sample.age, reference_m)
+        stuck = self.stuck.update(sample.position, last_valve_v)
+        if stuck is not None:
+            raise SafetyStop(stuck)
+
+    def check_values(self, x: float, age: float, reference_m: float) -> None:
+        """The checks of one reading but the stuck sensor's (position ``x`` m, its
+        ``age`` s): non-finite, watchdog, soft limits, divergence, in that order.
+        The loop calls it only when its shortcut for "all fine" does not hold."""
         lim = self.limits
         if not math.isfinite(x):
             raise SafetyStop(f"the sensor gave a non-finite position ({x!r})")
-        if sample.age > lim.watchdog_s:
-            raise SafetyStop(f"sensor watchdog: no new position for {sample.age * 1e3:.1f} ms (limit {lim.watchdog_s * 1e3:g} ms)")
+        if age > lim.watchdog_s:
+            raise SafetyStop(f"sensor watchdog: no new position for {age * 1e3:.1f} ms (limit {lim.watchdog_s * 1e3:g} ms)")
         if not lim.position_min_m <= x <= lim.position_max_m:
             raise SafetyStop(
                 f"left the soft limits: position {x:.4f} m outside {lim.position_min_m:g}..{lim.position_max_m:g} m"
@@ -215,6 +223,3 @@ class SafetyMonitor:
         error = reference_m - x
         if abs(error) > lim.max_error_m:
             raise SafetyStop(f"diverging loop: |reference - position| = {abs(error):.4f} m > max_error_m = {lim.max_error_m:g} m")
-        stuck = self.stuck.update(x, last_valve_v)
-        if stuck is not None:
-            raise SafetyStop(stuck)

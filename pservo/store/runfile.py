@@ -36,6 +36,8 @@ run was interrupted (:attr:`RunRecord.interrupted`).
 from __future__ import annotations
 
 import datetime as _dt
+import errno
+import fcntl
 import json
 import math
 import os
@@ -79,7 +81,17 @@ METRIC_UNITS = {
 #: Root attributes stored as JSON strings.
 JSON_ATTRS = ("device", "rig", "protocol", "controller")
 
-_CHUNK = 4096  # samples per chunk: 32 kB per float64 signal, about 4 s at 1 kHz
+#: samples per chunk when the writer is not told (the runner uses its block: at most 0.2 s of samples)
+DEFAULT_CHUNK = 1024
+
+
+def _size_text(n: int) -> str:
+    return f"{n / 1e6:.2f} MB" if n >= 1e6 else f"{n / 1e3:.0f} kB"
+
+
+def _errno_text(exc: OSError) -> str:
+    name = errno.errorcode.get(exc.errno or 0, "")
+    return f"{exc.strerror or exc} ({name})" if name else str(exc.strerror or exc)
 
 
 def utc_now() -> _dt.datetime:
@@ -122,21 +134,220 @@ def ensure_runs_dir(runs_dir: Path) -> Path:
     return runs_dir
 
 
-def _create_unique(runs_dir: Path, kind: str, moment: _dt.datetime) -> tuple[Path, h5py.File]:
-    """Create ``<UTC time>-<kind>.h5`` exclusively; ``-2``, ``-3``... if taken."""
+def _create_unique(runs_dir: Path, kind: str, moment: _dt.datetime) -> tuple[Path, int]:
+    """Create ``<UTC time>-<kind>.h5`` exclusively (``-2``, ``-3``... if taken): its path and fd."""
     stamp = moment.astimezone(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
     for n in range(1, 1000):
         suffix = "" if n == 1 else f"-{n}"
         path = runs_dir / f"{stamp}-{kind}{suffix}.h5"
         try:
-            return path, h5py.File(path, "x")  # "x": fail if it exists (two runs in one second)
+            # O_EXCL: fail if it exists (two runs in one second)
+            return path, os.open(path, os.O_RDWR | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), 0o644)
         except FileExistsError:
             continue
         except OSError as exc:
-            if path.exists():
-                continue
-            raise BadInput(f"cannot write run file {path}: {exc}") from None
+            raise BadInput(f"cannot write run file {path}: {exc.strerror or exc}") from None
     raise BadInput(f"cannot find a free run-file name in {runs_dir} for {stamp}-{kind}")
+
+
+def free_bytes(folder: Path) -> int:
+    """Bytes an unprivileged writer may still use in ``folder``'s file system."""
+    st = os.statvfs(folder)
+    return st.f_bavail * st.f_frsize
+
+
+def _fallocate_keep_size(fd: int, offset: int, length: int) -> None:
+    """Reserve disk blocks for [offset, offset + length) without changing the
+    file's size (Linux ``fallocate(FALLOC_FL_KEEP_SIZE)``); OSError if refused."""
+    global _libc_fallocate
+    if _libc_fallocate is None:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        func = libc.fallocate
+        func.argtypes = (ctypes.c_int, ctypes.c_int, ctypes.c_int64, ctypes.c_int64)
+        _libc_fallocate = (func, ctypes)
+    func, ctypes = _libc_fallocate
+    if func(fd, 1, offset, length) != 0:  # 1 = FALLOC_FL_KEEP_SIZE
+        err = ctypes.get_errno()
+        raise OSError(err, os.strerror(err))
+
+
+_libc_fallocate = None
+
+
+class StorageFault(Exception):
+    """The run file cannot take more data (a write failed, the disk is full, the
+    file was removed); the message names the file and the cause."""
+
+
+class _GuardedIO:
+    """The run file's bytes as a file object for h5py's ``fileobj`` driver.
+
+    Why not HDF5's own (sec2) driver: once one of its writes fails (ENOSPC,
+    EIO), HDF5's caches no longer match the disk, the next flush or close may
+    crash the process (seen: segmentation faults and bus errors on a full
+    tmpfs), and a flush cut in the middle leaves an index pointing past the
+    end of the file ("addr overflow") or at chunks never written (zeros).
+    Here:
+
+    - HDF5's writes are held in memory until the writer's flush is complete
+      (:meth:`commit`, at most 0.2 s of run time later). They then go to disk
+      new space first (the new chunks and index nodes, past the end of what is
+      on disk, which nothing on disk points to yet), the metadata rewritten in
+      place last (object headers, index nodes, the superblock's end of file).
+      A write that fails among the new space leaves the file on disk exactly
+      as it was after the previous flush: readable, with everything flushed
+      before. Only a failure among the last in-place writes (a few hundred
+      bytes; a dying disk, EIO) can still damage the file.
+    - A write never fails as far as HDF5 knows: after the first error
+      (:attr:`error`) nothing more reaches the disk; the writes stay in memory,
+      where reads find them, so HDF5 stays consistent and closes cleanly.
+    - Space is reserved ahead (``fallocate`` with KEEP_SIZE: the file's size
+      does not change, a reader sees nothing of it): :meth:`reserve` keeps at
+      least ``ahead`` bytes beyond the end of the data and says when it cannot
+      (the disk is filling up) while the reserve still holds the run's last
+      writes. So HDF5's writes do not meet ENOSPC in practice.
+    - Writes are whole (a short write is continued); ``truncate`` is applied
+      only at :meth:`finish` (HDF5 asks for it at every flush; the reserve needs
+      the blocks past the end).
+    """
+
+    def __init__(self, fd: int, path: Path):
+        self.fd = fd
+        self.path = path
+        self.pos = 0
+        self.size = os.fstat(fd).st_size  # the end of the data HDF5 wrote (its EOF)
+        self.on_disk = self.size  # the end of what is committed to disk
+        self.reserved = self.size  # blocks reserved up to here
+        self.eoa = None  # the size HDF5 last asked to truncate to
+        self.error: OSError | None = None
+        self.can_reserve = True
+        self._pending: list[tuple[int, bytes]] = []  # (offset, bytes) not on disk yet, in order
+        st = os.fstat(fd)
+        self._ident = (st.st_dev, st.st_ino)
+
+    # the file-object interface h5py's fileobj driver calls -------------------
+    def seek(self, pos: int, whence: int = 0) -> int:
+        self.pos = pos if whence == 0 else (self.pos + pos if whence == 1 else self.size + pos)
+        return self.pos
+
+    def tell(self) -> int:
+        return self.pos
+
+    def readinto(self, buf) -> int:
+        view = memoryview(buf).cast("B")
+        n = len(view)
+        got = 0
+        if self.pos < self.on_disk:
+            try:
+                data = os.pread(self.fd, min(n, self.on_disk - self.pos), self.pos)
+            except OSError:
+                data = b""
+            got = len(data)
+            view[:got] = data
+        view[got:] = bytes(n - got)
+        for start, chunk in self._pending:  # later writes win
+            lo, hi = max(start, self.pos), min(start + len(chunk), self.pos + n)
+            if lo < hi:
+                view[lo - self.pos:hi - self.pos] = chunk[lo - start:hi - start]
+        self.pos += n
+        return n
+
+    def read(self, size: int = -1) -> bytes:
+        buf = bytearray(max(0, self.size - self.pos) if size is None or size < 0 else size)
+        self.readinto(buf)
+        return bytes(buf)
+
+    def write(self, buf) -> int:
+        data = bytes(memoryview(buf).cast("B"))
+        self._pending.append((self.pos, data))
+        self.pos += len(data)
+        self.size = max(self.size, self.pos)
+        return len(data)
+
+    def truncate(self, size: int | None = None) -> int:
+        self.eoa = self.pos if size is None else int(size)
+        return self.eoa
+
+    def flush(self) -> None:
+        pass  # the writer commits when its flush is complete (commit)
+
+    def commit(self) -> None:
+        """Put the held writes on disk: new space first, in-place rewrites last."""
+        if self.error is not None or not self._pending:
+            return
+        edge = self.on_disk
+        fresh, rewrite = [], []
+        for start, data in self._pending:
+            end = start + len(data)
+            if end <= edge:
+                rewrite.append((start, data))
+            elif start >= edge:
+                fresh.append((start, data))
+            else:
+                rewrite.append((start, data[:edge - start]))
+                fresh.append((edge, data[edge - start:]))
+        # The superblock (the first bytes: the end of file HDF5 trusts) first among the
+        # rewrites, so that the rest of the metadata never points past it.
+        rewrite.sort(key=lambda item: item[0] >= 512)
+        try:
+            for start, data in (*fresh, *rewrite):
+                done = 0
+                while done < len(data):
+                    done += os.pwrite(self.fd, data[done:], start + done)
+        except OSError as exc:
+            self.error = exc  # from now on nothing reaches the disk; the writes stay readable here
+            return
+        self._pending = []
+        self.on_disk = max(self.on_disk, self.size)
+
+    # the writer's side ---------------------------------------------------------
+    def reserve(self, ahead: int) -> None:
+        """Keep ``ahead`` bytes reserved past the data; StorageFault if the disk has no room."""
+        if not self.can_reserve or self.error is not None or self.reserved >= self.size + ahead:
+            return
+        start = max(self.reserved, self.size)
+        want = self.size + 2 * ahead
+        try:
+            try:
+                _fallocate_keep_size(self.fd, start, want - start)
+            except OSError as exc:
+                if exc.errno != errno.ENOSPC:
+                    raise
+                want = self.size + ahead  # the least that still keeps the margin
+                _fallocate_keep_size(self.fd, start, want - start)
+        except OSError as exc:
+            if exc.errno in (errno.EOPNOTSUPP, errno.ENOSYS, errno.EINVAL):
+                self.can_reserve = False  # this file system cannot reserve: the free-space check stays
+                return
+            raise StorageFault(f"the disk holding the run file {self.path} is full ({exc.strerror}); "
+                               f"{free_bytes(self.path.parent) / 1e3:.0f} kB free") from None
+        self.reserved = want
+
+    def removed(self) -> bool:
+        """The path no longer names the file being written (deleted or replaced)."""
+        try:
+            st = os.stat(self.path)
+        except OSError:
+            return True
+        return (st.st_dev, st.st_ino) != self._ident
+
+    def finish(self) -> None:
+        """After HDF5 closed: its last writes committed, the file cut to HDF5's end
+        (the reserve released), closed."""
+        try:
+            self.commit()
+            if self.error is None:
+                end = self.eoa if self.eoa is not None else self.size
+                # Growing by one byte, then cutting back, frees the blocks reserved past the end on
+                # every file system (a truncate to the same size may keep them).
+                os.ftruncate(self.fd, end + 1)
+                os.ftruncate(self.fd, end)
+        except OSError:
+            pass
+        finally:
+            os.close(self.fd)
 
 
 _TEXT = h5py.string_dtype("utf-8")
@@ -153,21 +364,48 @@ def _write_at(dsid, start: int, values: np.ndarray) -> None:
     dsid.write(h5py.h5s.create_simple((values.size,)), file_space, values)
 
 
+def estimate_bytes(samples: int, events: int = 0, header_bytes: int = 0, chunk: int = DEFAULT_CHUNK) -> int:
+    """An upper bound of the size (bytes) of a run file of ``samples`` samples
+    and ``events`` events: the signals uncompressed (8 bytes per value; the
+    compression only makes them smaller), the chunk index (measured: under 64
+    bytes per chunk of a signal), the events (under 300 bytes each), the
+    header's descriptions and 40 kB of HDF5 structure."""
+    chunks = -(-int(samples) // max(1, int(chunk))) * len(SIGNALS)
+    return int(samples) * len(SIGNALS) * 8 + 64 * chunks + 300 * int(events) + int(header_bytes) + 40_000
+
+
+def reserve_bytes(chunk: int) -> int:
+    """Bytes the writer keeps reserved past the data (see :class:`_GuardedIO`): the
+    next block (a new chunk of every signal, index nodes, events in the heap) and
+    the run's last writes (the centring sample, the stop event, metrics, status),
+    twice over."""
+    block = len(SIGNALS) * (int(chunk) * 8 + 1024) + 16_384
+    return 2 * block + 65_536
+
+
 class RunFile:
     """The writer of one run file.
 
     Create it with :meth:`create` (picks the name), :meth:`append` blocks of
     samples, add :meth:`event`\\ s, :meth:`set_metrics`, then :meth:`close` with
     the final status and reason. Every append and event is flushed to disk.
+
+    Storage faults (module docstring "Storage faults"): :meth:`check_storage`
+    raises :class:`StorageFault` when the file cannot take more (a failed
+    write, the disk about to fill, the file removed); :attr:`fault` then names
+    the cause and :meth:`close` writes nothing more to a file that failed.
     """
 
-    def __init__(self, h5: h5py.File, path: Path):
+    def __init__(self, h5: h5py.File, path: Path, io: _GuardedIO | None = None, chunk: int = DEFAULT_CHUNK):
         self._h5 = h5
+        self._io = io
         self.path = Path(path)
         self.n_samples = 0
         self.n_events = 0
         self.closed = False
+        self.fault: str | None = None  #: why the file could take no more (None: it could)
         self._pending: list = []
+        self.reserve_bytes = reserve_bytes(chunk)
         # The datasets stay open while the file is: opening one by path costs ~50 us,
         # and closing it drops its chunk cache, so that the next write of a partial
         # chunk read it back from disk first (a pread per write).
@@ -187,17 +425,50 @@ class RunFile:
         seed: int | None,
         command_line: str = "",
         attrs: dict | None = None,
+        chunk: int | None = None,
+        compress: bool = True,
+        expected_samples: int | None = None,
+        expected_events: int = 0,
     ) -> RunFile:
         """A new run file in ``runs_dir`` with status ``running``, flushed to disk.
 
         ``attrs``: extra root attributes (numbers or strings; dicts and lists are
-        stored as JSON).
+        stored as JSON). ``chunk``: samples per chunk of every signal (the runner
+        gives its block, so that each chunk is written once); ``compress``:
+        deflate (level 1) with byte shuffle on the signals. ``expected_samples``:
+        refuse (BadInput) before creating anything when a file of that many
+        samples (:func:`estimate_bytes`) would not fit in the free space.
         """
         if kind not in KINDS:
             raise BadInput(f"unknown run kind {kind!r}; expected one of {', '.join(KINDS)}")
         runs_dir = ensure_runs_dir(runs_dir)
+        chunk = DEFAULT_CHUNK if chunk is None else max(1, int(chunk))
+        header = [to_json(v) for v in (device, rig, protocol, controller, attrs or {})] + [command_line]
+        header_bytes = sum(len(text.encode("utf-8", "replace")) for text in header)
+        if expected_samples is not None:
+            need = estimate_bytes(expected_samples, expected_events, header_bytes, chunk) + reserve_bytes(chunk)
+            free = free_bytes(runs_dir)
+            if need > free:
+                raise BadInput(
+                    f"the run file needs up to {_size_text(need)} ({expected_samples} samples of {len(SIGNALS)} "
+                    f"signals, uncompressed) but {runs_dir} has {_size_text(free)} free: refused before moving; "
+                    "free some space, use --runs on another disk, or shorten the run")
         started = utc_now()
-        path, h5 = _create_unique(runs_dir, kind, started)
+        path, fd = _create_unique(runs_dir, kind, started)
+        io = None
+        try:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # readers see "still being written", as with HDF5's lock
+            except OSError:
+                pass
+            io = _GuardedIO(fd, path)
+            h5 = h5py.File(io, "w")
+        except BaseException as exc:
+            os.close(fd)
+            path.unlink(missing_ok=True)
+            if isinstance(exc, OSError):
+                raise BadInput(f"cannot write run file {path}: {_one_line(exc)}") from None
+            raise
         try:
             a = h5.attrs
             a["schema"] = SCHEMA
@@ -214,8 +485,10 @@ class RunFile:
             for name, value in (attrs or {}).items():
                 a[name] = to_json(value) if isinstance(value, (dict, list, tuple)) else value
             signals = h5.create_group("signals")
+            options = dict(compression="gzip", compression_opts=1, shuffle=True) if compress else {}
             for name, unit in SIGNALS:
-                ds = signals.create_dataset(name, shape=(0,), maxshape=(None,), dtype="f8", chunks=(_CHUNK,))
+                ds = signals.create_dataset(name, shape=(0,), maxshape=(None,), dtype="f8", chunks=(chunk,),
+                                            **options)
                 ds.attrs["units"] = unit
             events = h5.create_group("events")
             text = h5py.string_dtype("utf-8")
@@ -225,11 +498,50 @@ class RunFile:
             metrics = h5.create_group("metrics")
             metrics.attrs["units"] = to_json(METRIC_UNITS)
             h5.flush()
-        except Exception:
+            io.commit()
+            run = cls(h5, path, io, chunk)
+            run.check_storage()
+        except BaseException as exc:
             h5.close()
+            io.finish()
             path.unlink(missing_ok=True)
+            if isinstance(exc, StorageFault):
+                raise BadInput(f"{exc}: refused before moving") from None
             raise
-        return cls(h5, path)
+        return run
+
+    def _flush(self) -> None:
+        self._h5.flush()
+        if self._io is not None:
+            self._io.commit()
+
+    # storage faults -----------------------------------------------------------
+    def check_storage(self) -> None:
+        """StorageFault (and :attr:`fault` set) if the file cannot take more:
+        a write failed, it was removed, or the disk has no room for the reserve
+        (then the reserve still holds the run's last writes)."""
+        if self.fault is not None:
+            raise StorageFault(self.fault)
+        io = self._io
+        if io is None:
+            return
+        if io.error is not None:
+            self.fault = f"writing the run file {self.path} failed: {_errno_text(io.error)}"
+        elif io.removed():
+            self.fault = f"the run file {self.path} was removed or replaced while the run was writing it"
+        else:
+            try:
+                io.reserve(self.reserve_bytes)
+            except StorageFault as exc:
+                self.fault = str(exc)
+        if self.fault is not None:
+            raise StorageFault(self.fault)
+
+    @property
+    def writable(self) -> bool:
+        """The file can still take its last writes (no failed write, not removed)."""
+        io = self._io
+        return io is None or (io.error is None and not io.removed())
 
     # writing ---------------------------------------------------------------
     # A block is written in steps (one signal per step, then the events, then
@@ -277,7 +589,7 @@ class RunFile:
             self._write_event_field(index, start, events)
         else:
             self.n_samples += step[1]
-            self._h5.flush()
+            self._flush()
         return not self._pending
 
     def write_all(self) -> None:
@@ -298,7 +610,7 @@ class RunFile:
         self.n_events += 1
         for index in range(3):
             self._write_event_field(index, start, [(t, code, text)])
-        self._h5.flush()
+        self._flush()
 
     def _write_event_field(self, index: int, start: int, events: list[tuple[float, str, str]]) -> None:
         if index == 0:
@@ -311,31 +623,41 @@ class RunFile:
         """Set root attributes (dicts and lists as JSON)."""
         for name, value in attrs.items():
             self._h5.attrs[name] = to_json(value) if isinstance(value, (dict, list, tuple)) else value
-        self._h5.flush()
+        self._flush()
 
     def set_metrics(self, metrics: dict) -> None:
         """Store the metrics (numbers) as attributes of the ``metrics`` group."""
         group = self._h5["metrics"]
         for name, value in metrics.items():
             group.attrs[name] = value
-        self._h5.flush()
+        self._flush()
 
     def close(self, status: str, reason: str = "") -> None:
         """Final status (``complete``, ``aborted``, ``failed``) and reason; then close.
-        Safe to call twice (the second call does nothing)."""
+        Safe to call twice (the second call does nothing). A file that cannot
+        take more (:attr:`writable` false) is closed without writing: what is
+        on disk stays as it was."""
         if self.closed:
             return
         if status not in STATUSES[1:]:
             raise ValueError(f"final status must be one of {STATUSES[1:]}, not {status!r}")
         try:
-            self.write_all()
-            self._h5.attrs["status"] = status
-            self._h5.attrs["reason"] = reason
-            self._h5.attrs["finished"] = iso_utc(utc_now())
-            self._h5.flush()
+            if self.writable:
+                self.write_all()
+                self._h5.attrs["status"] = status
+                self._h5.attrs["reason"] = reason
+                self._h5.attrs["finished"] = iso_utc(utc_now())
+                self._flush()
         finally:
             self.closed = True
-            self._h5.close()
+            self._pending = []
+            try:
+                self._h5.close()
+            finally:
+                if self._io is not None:
+                    self._io.finish()
+        if self._io is not None and self._io.error is not None and self.fault is None:
+            self.fault = f"writing the run file {self.path} failed: {_errno_text(self._io.error)}"
 
     def __enter__(self) -> RunFile:
         return self

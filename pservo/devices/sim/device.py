@@ -95,6 +95,9 @@ class SimDevice(Device):
             self._sample = Sample(t=self._t, position=self._y, p1=self._p1, p2=self._p2, age=0.0)
         return self._sample
 
+    def read_values(self) -> tuple[float, float, float, float]:
+        return self._y, self._p1, self._p2, 0.0  # what _read() holds, without the Sample
+
     def _write(self, valve_v: float) -> None:
         p = self.params
         self._u = min(1.0, max(-1.0, (valve_v - p.valve_centre_v) / p.valve_span_v))
