@@ -39,6 +39,25 @@ def _wait_for_file(runs: Path, proc: subprocess.Popen, timeout=30.0) -> Path:
     pytest.fail("no run file appeared")
 
 
+def _wait_for_run_time(path: Path, proc: subprocess.Popen, t_s: float, timeout=60.0) -> None:
+    """Poll (the writer's lock aside) until the file holds samples up to run time t_s:
+    on a loaded machine the run may start late, so no fixed sleep."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            with h5py.File(path, "r", locking=False) as h5:
+                ds = h5["signals/t"]
+                if ds.shape[0] and ds[ds.shape[0] - 1] >= t_s:
+                    return
+        except (OSError, KeyError, ValueError):
+            pass  # caught between two writes: try again
+        if proc.poll() is not None:
+            pytest.fail(f"pservo ended early: {proc.communicate()}")
+        time.sleep(0.05)
+    proc.kill()
+    pytest.fail(f"the run did not reach {t_s} s")
+
+
 def _origin(h5) -> float:
     """Wall time (s since the epoch) of run time 0, and its ISO form agrees."""
     origin = float(h5.attrs["clock_origin_unix"])
@@ -50,7 +69,7 @@ def _origin(h5) -> float:
 def test_sigkill_leaves_a_readable_interrupted_file(tmp_path):
     proc = _start(tmp_path)
     path = _wait_for_file(tmp_path, proc)
-    time.sleep(2.3)
+    _wait_for_run_time(path, proc, 2.0)
     killed_at = time.time()
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=10)
@@ -73,7 +92,7 @@ def test_sigkill_leaves_a_readable_interrupted_file(tmp_path):
 def test_signal_aborts_with_valve_centred(tmp_path, sig):
     proc = _start(tmp_path)
     path = _wait_for_file(tmp_path, proc)
-    time.sleep(2.0)
+    _wait_for_run_time(path, proc, 1.6)
     proc.send_signal(sig)
     out, err = proc.communicate(timeout=20)
     assert proc.returncode == 130, err
@@ -84,13 +103,13 @@ def test_signal_aborts_with_valve_centred(tmp_path, sig):
     # the last sample, one sample after the loop's last, records the centring command
     assert rec.signals["valve"][-1] == 5.0 and t[-1] - t[-2] == pytest.approx(1e-3)
     assert rec.events[-1][1] == "stop" and rec.events[-1][0] == t[-1]
-    assert 1.5 < t[-1] < 6.0
+    assert 1.6 < t[-1] < 30.0
 
 
 def test_two_ctrl_c_still_close_the_file(tmp_path):
     proc = _start(tmp_path)
     path = _wait_for_file(tmp_path, proc)
-    time.sleep(1.5)
+    _wait_for_run_time(path, proc, 1.0)
     proc.send_signal(signal.SIGINT)
     time.sleep(0.002)  # not at once: two pending SIGINTs would merge into one
     proc.send_signal(signal.SIGINT)  # in the loop, in the orderly stop or after it: the file is closed

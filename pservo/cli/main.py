@@ -18,11 +18,37 @@ import threading
 EXIT_INTERRUPTED = 130
 
 
-def _sigterm_as_ctrl_c(signum, frame) -> None:
-    raise KeyboardInterrupt("SIGTERM")
+#: set once the exit status is decided. Later signals must not end the process
+#: otherwise (a second Ctrl-C after a run): a KeyboardInterrupt raised while the
+#: interpreter exits becomes death by SIGINT (returncode -2), and Python's own
+#: finalisation puts SIGINT back to its default action, which kills. So from
+#: then on SIGINT and SIGTERM are ignored (SIG_IGN, which finalisation keeps).
+_exiting = False
+
+
+def _ignore_signals() -> None:
+    global _exiting
+    _exiting = True
+    if threading.current_thread() is threading.main_thread():
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            try:
+                signal.signal(signum, signal.SIG_IGN)
+            except (OSError, ValueError):
+                pass
+
+
+def _on_signal(signum, frame) -> None:
+    if not _exiting:
+        raise KeyboardInterrupt("SIGTERM" if signum == signal.SIGTERM else "")
+
+
+def _exit(code) -> None:
+    _ignore_signals()
+    sys.exit(code)
 
 
 def _interrupted() -> None:
+    _ignore_signals()
     try:
         sys.stderr.write("pservo: error: interrupted\n")
         sys.stderr.flush()
@@ -35,12 +61,15 @@ def main() -> None:
         # A run routes SIGINT and SIGTERM to its own orderly stop (pservo.runner.stopping)
         # and puts this handler back when it ends.
         if threading.current_thread() is threading.main_thread():  # signals are only the main thread's
-            signal.signal(signal.SIGTERM, _sigterm_as_ctrl_c)
+            signal.signal(signal.SIGTERM, _on_signal)
+            signal.signal(signal.SIGINT, _on_signal)
         from pservo.cli.app import cli  # imports and registers every command
     except KeyboardInterrupt:
         _interrupted()
     try:
         cli.main(prog_name="pservo")
+    except SystemExit as exc:  # the status is decided: keep it
+        _exit(exc.code)
     except KeyboardInterrupt:  # between click's own handlers, e.g. while the message is printed
         _interrupted()
 
