@@ -49,8 +49,15 @@ def ramp_between(start_m: float, end_m: float, speed_m_s: float, ts_s: float) ->
 
 
 def sine(n: int, ts_s: float, offset_m: float, amplitude_m: float, frequency_hz: float) -> np.ndarray:
-    """offset + amplitude sin(2 pi f t_k)."""
-    return offset_m + amplitude_m * np.sin(2.0 * math.pi * frequency_hz * grid(n, ts_s))
+    """offset + amplitude sin(2 pi f t_k). Computed in place (one array of n,
+    no temporaries: an endurance run has millions of samples), the same
+    operations in the same order as the expression."""
+    out = grid(n, ts_s)
+    out *= 2.0 * math.pi * frequency_hz
+    np.sin(out, out=out)
+    out *= amplitude_m
+    out += offset_m
+    return out
 
 
 def step(n: int, offset_m: float, amplitude_m: float) -> np.ndarray:

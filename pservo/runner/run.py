@@ -160,6 +160,10 @@ def execute_plan(
                 command_line=command_line,
                 attrs={**full.attrs, "ts": full.ts},
                 chunk=block_samples(full.ts, paced),
+                # Compression (deflate 1 + shuffle, about 1..6 us a sample: bench/long_run.py) where it pays:
+                # a paced run has a sample time's slack for it and fills a disk over hours; a simulated
+                # run would run that much slower, and is made again from its seed.
+                compress=paced,
                 expected_samples=full.n + 1,
                 expected_events=len(full.marks) + len(full.phases) + MAX_SATURATION_EVENTS + 1,
             )

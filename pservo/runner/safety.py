@@ -56,22 +56,31 @@ def check_plan(reference: np.ndarray, limits: SafetyLimits, what: str = "the ref
     reference = np.asarray(reference, dtype=float)
     if reference.size == 0:
         raise BadInput(f"{what} is empty")
-    if not np.isfinite(reference).all():
+    # In blocks (bounded temporaries: a 24 h reference has 86 million samples); a block
+    # overlaps the next by one sample, for the jumps between them.
+    lo, hi, jump, finite = math.inf, -math.inf, 0.0, True
+    step = 1 << 16
+    for k0 in range(0, reference.size, step):
+        part = reference[k0:k0 + step + 1]
+        if not np.isfinite(part).all():
+            finite = False
+            break
+        lo, hi = min(lo, float(part.min())), max(hi, float(part.max()))
+        if part.size > 1:
+            jump = max(jump, float(np.max(np.abs(np.diff(part)))))
+    if not finite:
         raise BadInput(f"{what} is not finite everywhere")
-    lo, hi = float(reference.min()), float(reference.max())
     if lo < limits.position_min_m or hi > limits.position_max_m:
         raise BadInput(
             f"{what} spans {lo:.6g}..{hi:.6g} m, outside the rig's soft limits "
             f"{limits.position_min_m:g}..{limits.position_max_m:g} m by "
             f"{max(limits.position_min_m - lo, hi - limits.position_max_m):.3g} m; refused before moving"
         )
-    if reference.size > 1:
-        jump = float(np.max(np.abs(np.diff(reference))))
-        if jump > limits.max_error_m:
-            raise BadInput(
-                f"{what} jumps by {jump:.4f} m in one sample, more than the rig's divergence bound "
-                f"max_error_m = {limits.max_error_m:g} m; use a smaller amplitude"
-            )
+    if reference.size > 1 and jump > limits.max_error_m:
+        raise BadInput(
+            f"{what} jumps by {jump:.4f} m in one sample, more than the rig's divergence bound "
+            f"max_error_m = {limits.max_error_m:g} m; use a smaller amplitude"
+        )
 
 
 def check_start(position_m: float, limits: SafetyLimits) -> None:

@@ -176,6 +176,19 @@ def _fallocate_keep_size(fd: int, offset: int, length: int) -> None:
 _libc_fallocate = None
 
 
+#: the most metadata (chunk index nodes, object headers) a writer caches (bytes)
+METADATA_CACHE_BYTES = 2 << 20
+
+
+def _bound_metadata_cache(h5: h5py.File) -> None:
+    config = h5.id.get_mdc_config()
+    config.set_initial_size = True
+    config.initial_size = min(config.initial_size, METADATA_CACHE_BYTES)
+    config.min_size = min(config.min_size, METADATA_CACHE_BYTES)
+    config.max_size = METADATA_CACHE_BYTES
+    h5.id.set_mdc_config(config)
+
+
 class StorageFault(Exception):
     """The run file cannot take more data (a write failed, the disk is full, the
     file was removed); the message names the file and the cause."""
@@ -462,7 +475,10 @@ class RunFile:
             except OSError:
                 pass
             io = _GuardedIO(fd, path)
-            h5 = h5py.File(io, "w")
+            # Bounded caches: HDF5 2.0 keeps up to 8 MB of chunks per dataset (7 signals: 56 MB)
+            # and up to 32 MB of metadata; a run writes each chunk once and never reads it back.
+            h5 = h5py.File(io, "w", rdcc_nbytes=max(262_144, 4 * chunk * 8), rdcc_nslots=521, rdcc_w0=1.0)
+            _bound_metadata_cache(h5)
         except BaseException as exc:
             os.close(fd)
             path.unlink(missing_ok=True)
