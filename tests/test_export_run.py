@@ -63,7 +63,7 @@ def test_interrupted_run_exports_what_it_holds_and_says_so(tmp_path):
     rf = RunFile.create(tmp_path, "track", device={"kind": "sim"}, rig={}, protocol={}, controller={}, seed=1)
     n = 20
     rf.append(np.vstack([np.arange(n) * 1e-3] + [np.zeros(n)] * 6))
-    rf._h5.close()  # the writer dies: status stays "running"
+    rf.abandon()  # the writer dies: status stays "running"
     out = export_run(rf.path, "csv")
     text = out.read_text()
     assert "# status: running" in text and "# note: interrupted run" in text and "# interrupted: true" in text
@@ -85,7 +85,7 @@ def _qa_run(tmp_path, close=True):
     if close:
         rf.close("complete")
     else:
-        rf._h5.close()  # kill -9: status stays "running"
+        rf.abandon()  # kill -9: status stays "running"
     return rf.path
 
 

@@ -23,7 +23,7 @@ def _run(tmp, kind="track", ref="sine", device=None, controller="pid", ise=1e-3,
     if status != "running":  # "running": the writer "dies" (file left as is)
         rf.close(status, "" if status == "complete" else "soft limit left")
     else:
-        rf._h5.close()
+        rf.abandon()
     return rf.path
 
 

@@ -171,13 +171,10 @@ def events_path(out: Path) -> Path:
 
 
 def _write(path: Path, write) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        write(tmp)
-        tmp.replace(path)
-    except OSError as exc:
-        tmp.unlink(missing_ok=True)
-        raise BadInput(f"cannot write {path}: {exc.strerror or exc}") from None
+    """Whole or not at all (a temporary name, then renamed): no 0-byte file on a full disk."""
+    from pservo.store.atomic import write_atomic
+
+    write_atomic(path, write)
 
 
 def export_files(run_path, fmt: str, out_path=None):

@@ -30,12 +30,16 @@ def _plt():
 
 
 def _save(fig, path: Path) -> Path:
+    """The figure as a PNG at ``path``, written whole or not at all (no 0-byte file on a full disk)."""
+    from pservo.store.atomic import write_atomic
+
     path = Path(path)
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(path, dpi=110)
-    except OSError as exc:
-        raise BadInput(f"cannot write figure {path}: {exc.strerror or exc}") from None
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise BadInput(f"cannot write figure {path}: {exc.strerror or exc}") from None
+        write_atomic(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"), "figure")
     finally:
         _plt().close(fig)
     return path
@@ -161,7 +165,8 @@ def report_figures(paths, out_dir, fits: dict | None = None) -> list[Path]:
 
     ``fits``: run path -> fit results already made (pservo.analysis.fit.fit_run),
     used instead of fitting again. Identification runs that cannot be fitted
-    (interrupted, too short) are skipped."""
+    (interrupted, too short) and run files that cannot be read (the report
+    lists them as unreadable) are skipped."""
     from pservo.analysis.fit import fit_run, fo_response, int_response
     from pservo.errors import PservoError
     from pservo.store.runfile import open_run
@@ -169,7 +174,10 @@ def report_figures(paths, out_dir, fits: dict | None = None) -> list[Path]:
     out_dir = Path(out_dir)
     written = []
     for p in paths:
-        record = open_run(Path(p))
+        try:
+            record = open_run(Path(p))
+        except BadInput:
+            continue
         stem = Path(p).stem
         if record.kind == "track" and len(record.signals.get("t", ())) > 1:
             from pservo.analysis.report import controller_label, plant_label, reference_label

@@ -276,24 +276,44 @@ def tables(rows: list[dict]) -> list[Table]:
     others = [r for r in rows if r not in track]
     if others:
         header = ["file", "kind", "status", "plant", "time (s)", "reason"]
-        lines = [[Path(r["file"]).name, str(r["kind"]), r["status"], str(r["plant"]),
+        lines = [[Path(r["file"]).name, str(r["kind"] or "-"), r["status"], str(r["plant"] or "-"),
                   f"{r['duration']:.3g}" if r["duration"] is not None else "-", r["reason"] or ""] for r in others]
         out.append(Table("Other runs", header, lines))
     return out
 
 
+#: the status of a run file that cannot be read (damaged, truncated, not a run)
+UNREADABLE = "unreadable"
+
+
+def unreadable_row(path, reason: str) -> dict:
+    """The row of a run file that cannot be read: status ``unreadable``, the reason."""
+    row = {k: None for k in ROW_KEYS}
+    row.update(file=str(path), status=UNREADABLE, reason=reason)
+    return row
+
+
 def rows_of(paths) -> list[dict]:
-    """Read run files (pservo.store.runfile.open_run) into rows; BadInput if none."""
+    """Read run files (pservo.store.runfile.open_run) into rows; BadInput if none.
+    A file that cannot be read gets an :func:`unreadable_row` with the reason."""
     from pservo.store.runfile import open_run
 
     paths = list(paths)
     if not paths:
         raise BadInput("no run files to report on")
-    return [run_row(open_run(Path(p))) for p in paths]
+    rows = []
+    for p in paths:
+        try:
+            rows.append(run_row(open_run(Path(p))))
+        except BadInput as exc:
+            rows.append(unreadable_row(p, str(exc)))
+    return rows
 
 
 def to_json(rows: list[dict]) -> str:
-    return json.dumps([{k: r.get(k) for k in ROW_KEYS} for r in rows], indent=2)
+    """The rows' ROW_KEYS; an unreadable file's row also has its ``reason``."""
+    return json.dumps([{k: r.get(k) for k in ROW_KEYS} | ({"reason": r["reason"]} if r["status"] == UNREADABLE else {})
+                       for r in rows], indent=2)
 
 
 def to_csv(rows: list[dict]) -> str:

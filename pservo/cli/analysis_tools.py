@@ -93,7 +93,10 @@ def tune_cmd(app: AppContext, model, controller, output, map_file, ts, u_max, ms
               help="Folder for figures: track and warm-up runs, step fit, Bode of the DFT fits (PNG).")
 @click.pass_obj
 def report_cmd(app: AppContext, runs, fmt, figures):
-    """Tables of runs in the paper's Table 1 layout (ISE per reference and controller)."""
+    """Tables of runs in the paper's Table 1 layout (ISE per reference and controller).
+
+    A run file that cannot be read is listed as unreadable with the reason;
+    the exit status is then 1."""
     from pservo.analysis import report
 
     rows = report.rows_of(runs)
@@ -114,6 +117,12 @@ def report_cmd(app: AppContext, runs, fmt, figures):
 
         written = report_figures(runs, figures)
         app.err.print(f"{len(written)} figure(s) in {plain(figures)}")
+    bad = [r for r in rows if r["status"] == report.UNREADABLE]
+    if bad:  # the table of the others is out; scripts still notice
+        from pservo.errors import RunFailed
+
+        raise RunFailed(f"{len(bad)} of {len(rows)} run files unreadable: {bad[0]['reason']}"
+                        + (f" (and {len(bad) - 1} more, listed above)" if len(bad) > 1 else ""))
 
 
 @click.command("export")

@@ -338,13 +338,17 @@ def _bumpless_c(name: str, real: str, controller, ops, n_int: int, lit) -> str:
 
 def export_c(controller: SumOfPowersController, directory, name: str = "pservo_ctrl", precision: str = "double") -> list[Path]:
     """Write ``NAME.h`` and ``NAME.c`` into ``directory`` (created); returns their paths."""
+    from pservo.store.atomic import write_atomic
+
     header, source = generate_c(controller, name, precision)
     out = Path(directory)
     try:
         out.mkdir(parents=True, exist_ok=True)
-        h, c = out / f"{name}.h", out / f"{name}.c"
-        h.write_text(header)
-        c.write_text(source)
     except OSError as exc:
         raise BadInput(f"cannot write the C files into {out}: {exc.strerror}") from None
+    h, c = out / f"{name}.h", out / f"{name}.c"
+    # each whole or not at all (no 0-byte file on a full disk); the source last, so that
+    # a source is never there without its header
+    write_atomic(h, lambda tmp: tmp.write_text(header), "the C header")
+    write_atomic(c, lambda tmp: tmp.write_text(source), "the C source")
     return [h, c]

@@ -675,6 +675,20 @@ class RunFile:
         if self._io is not None and self._io.error is not None and self.fault is None:
             self.fault = f"writing the run file {self.path} failed: {_errno_text(self._io.error)}"
 
+    def abandon(self) -> None:
+        """Let go of the file as a killed writer would: nothing more is written
+        (the status stays ``running``), the lock is released. For tests."""
+        if self.closed:
+            return
+        self.closed = True
+        if self._io is not None:
+            self._io.error = self._io.error or OSError(0, "abandoned")
+        try:
+            self._h5.close()
+        finally:
+            if self._io is not None:
+                os.close(self._io.fd)
+
     def __enter__(self) -> RunFile:
         return self
 
