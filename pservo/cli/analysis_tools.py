@@ -156,6 +156,29 @@ def export_cmd(app: AppContext, run, fmt, output):
         click.echo(str(path))
 
 
+@click.command("recover")
+@click.argument("run", type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path),
+              help="The new run file (default: <run>-recovered.h5 beside it).")
+@click.pass_obj
+def recover_cmd(app: AppContext, run, output):
+    """Salvage a truncated or damaged run file into a new one marked recovered.
+
+    \b
+    Every whole chunk of the signals that still lies in the file and reads
+    back is kept, up to the first that does not; all signals are cut to the
+    length they all reached; events up to the last sample kept. The damaged
+    file is not changed. Prints the new file's path; what was kept on stderr.
+    """
+    from pservo.store.recover import recover
+
+    path, summary = recover(run, output)
+    app.err.print(f"kept {summary['samples_kept']} of {summary['samples_in_index']} samples and "
+                  f"{summary['events_kept']} events from {plain(run)} ({summary['bytes']} of "
+                  f"{summary['bytes_expected']} bytes)")
+    click.echo(str(path))
+
+
 @click.command("demo")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
               help="Folder for everything the demo makes (default ./demo-out, or --runs when given).")
@@ -222,4 +245,4 @@ class _DemoView:
         self._bar.refresh()
 
 
-COMMANDS: list = [fit_cmd, tune_cmd, report_cmd, export_cmd, demo_cmd]
+COMMANDS: list = [fit_cmd, tune_cmd, report_cmd, export_cmd, recover_cmd, demo_cmd]

@@ -52,7 +52,7 @@ from pservo.errors import BadInput
 
 SCHEMA = "pservo-run/1"
 KINDS = ("warmup", "identify-step", "identify-dft", "track")
-STATUSES = ("running", "complete", "aborted", "failed")
+STATUSES = ("running", "complete", "aborted", "failed", "recovered")  # recovered: pservo recover (store/recover.py)
 
 #: The signals, in column order of a block, with their units.
 SIGNALS: tuple[tuple[str, str], ...] = (
