@@ -50,20 +50,39 @@ def _cut(src: Path, fraction: float, folder: Path) -> Path:
     return out
 
 
-@pytest.mark.parametrize("fraction,at_least", [(0.9, 0.8), (0.99, 0.95), (0.999, 0.98), (1.0 - 1e-6, 0.98)])
+def _whole_chunks_before(src: Path, cut: int) -> int:
+    """From the intact file's own index: the samples of every signal whose leading
+    chunks lie wholly before byte ``cut`` (the least over the signals)."""
+    with h5py.File(src, "r") as h5:
+        least = None
+        for name in SIGNAL_NAMES:
+            ds = h5["signals"][name]
+            n, chunk, kept = ds.shape[0], ds.chunks[0], 0
+            while kept < n:
+                info = ds.id.get_chunk_info_by_coord((kept,))
+                if info.byte_offset + info.size > cut:
+                    break
+                kept = min(n, kept + chunk)
+            least = kept if least is None else min(least, kept)
+    return least
+
+
+@pytest.mark.parametrize("fraction", [0.75, 0.9, 0.99, 0.999, 1.0 - 1e-6])
 @pytest.mark.parametrize("which", ["sim_run", "compressed_run"])
-def test_recover_keeps_every_whole_chunk_left(tmp_path, request, which, fraction, at_least):
+def test_recover_keeps_every_whole_chunk_left(tmp_path, request, which, fraction):
     src = request.getfixturevalue(which)
     original = open_run(src)
     cut = _cut(src, fraction, tmp_path)
+    expected = _whole_chunks_before(src, cut.stat().st_size)
+    if expected == 0:
+        pytest.skip(f"no whole chunk of every signal before {fraction:.0%} of this file")
     with pytest.raises(BadInput):
         open_run(cut)  # truncated: it does not open
     out, summary = recover(cut)
     rec = open_run(out)  # a valid run file
     assert rec.status == "recovered" and "recovered from" in rec.reason
     n = rec.signals["t"].size
-    total = original.signals["t"].size
-    assert at_least * total <= n <= total
+    assert n == expected  # every whole chunk left, and nothing more
     for name in SIGNAL_NAMES:
         np.testing.assert_array_equal(rec.signals[name], original.signals[name][:n])
     with h5py.File(out, "r") as h5:  # plain h5py

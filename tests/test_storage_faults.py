@@ -150,20 +150,19 @@ class _Watched:
         self.dev.centre = centred
 
 
-def _track(runs, watched: _Watched | None = None, **kw):
+def _track(runs, watched: _Watched | None = None, duration=3.0, **kw):
     device = watched.dev if watched is not None else "sim"
-    return run_track("sine", "4", duration=3.0, device=device, runs_dir=runs, seed=3, **kw)
+    return run_track("sine", "4", duration=duration, device=device, runs_dir=runs, seed=3, **kw)
 
 
-def _eio_in_new_space(after_calls: int, log: list | None = None):
+def _eio_in_new_space(after_bytes: int, log: list | None = None):
     """os.pwrite that fails with EIO on every write into new space (past the
-    file's end on disk) after ``after_calls`` calls: a disk refusing new blocks."""
+    file's end on disk) once the file holds ``after_bytes``: a disk refusing new blocks."""
     real = os.pwrite
-    calls = {"n": 0}
 
     def pwrite(fd, data, offset):
-        calls["n"] += 1
-        if calls["n"] >= after_calls and offset >= os.fstat(fd).st_size:
+        size = os.fstat(fd).st_size
+        if size >= after_bytes and offset >= size:
             if log is not None:
                 log.append("write failed")
             raise OSError(errno.EIO, os.strerror(errno.EIO))
@@ -173,22 +172,22 @@ def _eio_in_new_space(after_calls: int, log: list | None = None):
 
 
 def test_a_failing_write_stops_the_run_and_keeps_what_was_flushed(tmp_path, monkeypatch):
-    """EIO on a write into new space after the 150th write: the run stops at
+    """EIO on a write into new space once 200 kB are on disk: the run stops at
     the end of that block, the file is not touched again; what was on disk
     before reads with plain h5py (the status could not be written: interrupted)."""
     real = os.pwrite
     watched = _Watched()
-    pwrite = _eio_in_new_space(150, watched.log)
+    pwrite = _eio_in_new_space(200_000, watched.log)
 
     monkeypatch.setattr(runfile_mod.os, "pwrite", pwrite)
-    result = _track(tmp_path, watched)
+    result = _track(tmp_path, watched, duration=60.0)
     monkeypatch.setattr(runfile_mod.os, "pwrite", real)
     # the loop stopped at the end of the block whose write failed, then centred the valve
     assert watched.log[0] == "write failed" and "centre" in watched.log
     assert watched.dev.last_command_v == 5.0
     assert result.status == "failed" and "Input/output error (EIO)" in result.reason
     assert str(result.path) in result.reason and result.storage_fault
-    assert result.summary["samples"] < 4000  # it stopped, long before the 4 s of the plan
+    assert result.summary["samples"] < 60000  # it stopped, before the end of the plan
     sig = _valid_signals(result.path)
     attrs = sig.pop("attrs")
     assert attrs["status"] == "running"  # the file could not take the status: it says "interrupted"
@@ -203,9 +202,9 @@ def test_cli_one_line_for_a_failing_write(tmp_path):
         "import errno, os, sys\n"
         "import pservo.store.runfile as m\n"
         "from tests.test_storage_faults import _eio_in_new_space\n"
-        "m.os.pwrite = _eio_in_new_space(150)\n"
+        "m.os.pwrite = _eio_in_new_space(200_000)\n"
         "from pservo.cli.main import main\n"
-        f"sys.argv = ['pservo', '--runs', {str(tmp_path)!r}, '--seed', '1', 'track', '--ref', 'sine', '--controller', '4']\n"
+        f"sys.argv = ['pservo', '--runs', {str(tmp_path)!r}, '--seed', '1', 'track', '--ref', 'sine', '--controller', '4', '--duration', '60']\n"
         "main()\n"
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
@@ -227,14 +226,14 @@ def test_disk_full_without_a_reservation_is_still_safe(small_fs, monkeypatch):
 
     monkeypatch.setattr(runfile_mod, "_fallocate_keep_size", no_fallocate)
     monkeypatch.setattr(runfile_mod, "free_bytes", lambda folder: 1 << 40)  # the preflight believes it fits
-    _fill(small_fs, "filler", 960)  # 64 kB left: the header and a few blocks
+    _fill(small_fs, "filler", 700)  # 324 kB left: the header and a few writes
     runs = small_fs / "runs"
-    result = _track(runs)
+    result = _track(runs, duration=60.0)
     assert result.status == "failed" and "No space left on device (ENOSPC)" in result.reason, result.reason
     sig = _valid_signals(result.path)
     t = sig["t"]
     np.testing.assert_allclose(t, np.arange(t.size) * 1e-3, rtol=0, atol=1e-12)
-    assert result.summary["samples"] < 4000
+    assert result.summary["samples"] < 60000
 
 
 def test_run_file_removed_under_the_run(tmp_path):
@@ -248,6 +247,6 @@ def test_run_file_removed_under_the_run(tmp_path):
 
     result = _track(tmp_path, progress=progress)
     assert result.status == "failed" and "removed" in result.reason and str(seen["path"]) in result.reason
-    # noticed at the next block's write: within 0.2 s (and the centring sample)
-    assert seen["t"] < result.summary["duration_s"] <= seen["t"] + 0.2 + 2e-3
+    # noticed at the loop's next write (a simulation writes every 0.2 s of wall time) or its stop
+    assert seen["t"] < result.summary["duration_s"]
     assert not seen["path"].exists()

@@ -10,9 +10,12 @@ Memory does not grow with the run: the samples go into a block of at most
 0.2 s of run time, which is written and flushed to the run file as soon as it
 is full (right after the valve command, in the tick's slack; a paced loop
 spreads that write over the next few ticks, one dataset per tick), with the
-events; the metrics are summed block by block (:class:`_Metrics`). Each
+events; the metrics are summed block by block (:class:`_Metrics`). A paced
 block is one chunk of every signal, written once (compression then never
-rewrites a chunk).
+rewrites a chunk). A virtual-clock loop (a simulation, many times faster
+than real time) writes its blocks together every 0.2 s of wall time (at
+most MAX_BATCH samples): a killed run loses at most that much wall time, and
+the writes cost a fraction of a microsecond a sample instead of several.
 
 Storage faults: after each block the run file checks that it can take more
 (:meth:`RunFile.check_storage`: a failed write, the disk about to fill, the
@@ -60,14 +63,30 @@ WRITE_STEPS = len(SIGNALS) + 4  # the signals, the three event fields, the flush
 MAX_SATURATION_EVENTS = 50
 #: paced lateness values kept exactly for the percentiles; beyond, a 0.1 us histogram
 EXACT_LATENESS = 2_000_000
+#: a virtual-clock loop (a simulation, faster than real time) writes its blocks together,
+#: once FLUSH_EVERY_S of wall time has passed or this many samples wait (0.9 MB)
+MAX_BATCH = 16384
+#: samples per chunk of a virtual-clock run's file (uncompressed: a chunk is rewritten in place)
+VIRTUAL_CHUNK = 2048
 
 T, REF, POS, VALVE, P1, P2, LATE = range(len(SIGNALS))
 
 
 def block_samples(ts: float, paced: bool) -> int:
-    """Samples per block (and per chunk of the run file) of a loop at ``ts``."""
+    """Samples per block of a loop at ``ts`` (at most FLUSH_EVERY_S of run time)."""
     stepped = paced and ts <= STEPPED_WRITE_MAX_TS
     return max(1, int(FLUSH_EVERY_S / ts + 1e-9) - (WRITE_STEPS if stepped else 0))
+
+
+def chunk_samples(ts: float, paced: bool) -> int:
+    """Samples per chunk of the run file: a paced loop's block (each chunk written
+    once, whole: compression never rewrites one), else VIRTUAL_CHUNK."""
+    return block_samples(ts, paced) if paced else VIRTUAL_CHUNK
+
+
+def batch_bytes(ts: float, paced: bool) -> int:
+    """The most sample bytes one write of the loop carries (for the file's reserve)."""
+    return len(SIGNALS) * 8 * (block_samples(ts, paced) if paced else max(MAX_BATCH, block_samples(ts, paced)))
 
 
 @dataclass
@@ -251,6 +270,8 @@ def run_loop(
     lim = monitor.limits
     lo, hi, max_err, watchdog = lim.position_min_m, lim.position_max_m, lim.max_error_m, lim.watchdog_s
     wait = clock.wait
+    countdown = block
+    perf_counter = time.perf_counter
     gc_was_enabled = gc.isenabled()
     try:
         controller.reset(measurement=device.read().position, output=0.0)
@@ -288,8 +309,13 @@ def run_loop(
                     in_sat = True
                 else:
                     in_sat = False
-                if len(rec) >= 5 * block and not runfile.pending:
-                    state.write_block(runfile, stepped, hooks)
+                countdown -= 1
+                if countdown <= 0 and not runfile.pending:
+                    countdown = block
+                    # A paced loop writes every block; a virtual-clock loop, far faster than
+                    # real time, every FLUSH_EVERY_S of wall time (or MAX_BATCH samples).
+                    if paced or len(rec) >= 5 * MAX_BATCH or perf_counter() - state.last_write >= FLUSH_EVERY_S:
+                        state.write_block(runfile, stepped, hooks)
                     if progress is not None:
                         progress(Progress(plan.phase_at(k), k + 1, n, k * ts, plan.duration_s, r - x, paced))
                 elif stepped and runfile.pending:
@@ -336,6 +362,7 @@ class _State:
         self.watch = sorted(int(i) for i in watch)
         self.watched: dict[int, np.ndarray] = {}
         self.paced = paced
+        self.last_write = time.perf_counter()
 
     def take(self) -> np.ndarray:
         """The samples recorded since the last block as a (7, n) block; the record emptied."""
@@ -364,6 +391,7 @@ class _State:
         self.events.clear()
         runfile.stage(data, events)
         self.written = k0 + data.shape[1]
+        self.last_write = time.perf_counter()
         if not stepped:
             runfile.write_all()
             runfile.check_storage()
@@ -381,6 +409,12 @@ def _stop(plan, device, runfile, state: _State, status, reason, hurry, saturated
     try:
         if hurry:
             raise HurryStop()
+        try:  # a fault since the last write (a virtual-clock loop writes every 0.2 s of wall time)
+            runfile.check_storage()
+        except StorageFault as exc:
+            if str(exc) not in reason:
+                status, reason = "failed", f"{reason}; {exc}" if reason else str(exc)
+                outcome.status, outcome.reason = status, reason
         # The last sample records the centring command.
         k = outcome.samples
         t = k * plan.ts

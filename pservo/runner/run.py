@@ -32,7 +32,7 @@ from pservo.controllers.base import Controller
 from pservo.devices.base import Device
 from pservo.errors import BadInput
 from pservo.protocols import Plan, dft_plan, load_protocol, step_plan, track_plan, warmup_plan
-from pservo.runner.loop import MAX_SATURATION_EVENTS, POS, REF, Progress, block_samples, run_loop
+from pservo.runner.loop import MAX_SATURATION_EVENTS, POS, REF, Progress, batch_bytes, chunk_samples, run_loop
 from pservo.runner.safety import SafetyMonitor, check_plan, check_start
 from pservo.runner.stopping import StopRequest, stop_on_signals
 from pservo.store.rigfile import Rig, resolve_rig
@@ -159,7 +159,8 @@ def execute_plan(
                 seed=seed,
                 command_line=command_line,
                 attrs={**full.attrs, "ts": full.ts},
-                chunk=block_samples(full.ts, paced),
+                chunk=chunk_samples(full.ts, paced),
+                batch_bytes=batch_bytes(full.ts, paced),
                 # Compression (deflate 1 + shuffle, about 1..6 us a sample: bench/long_run.py) where it pays:
                 # a paced run has a sample time's slack for it and fills a disk over hours; a simulated
                 # run would run that much slower, and is made again from its seed.

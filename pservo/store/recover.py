@@ -166,8 +166,10 @@ def recover(path: Path, out: Path | None = None) -> tuple[Path, dict]:
                 signals[name], claimed[name] = values, n
             n = min(v.size for v in signals.values())
             if n == 0:
-                raise BadInput(f"cannot recover {path}: not one whole chunk of every signal is left in its "
-                               f"{real} bytes (the file says it had {eoa})")
+                raise BadInput(
+                    f"cannot recover {path}: {real} of its {eoa} bytes are left and the chunk index of its signals "
+                    "cannot locate one whole chunk of every signal in them (the old HDF5 format's index moves the "
+                    "first entries into nodes written later, which are in the part lost); see docs/run-file.md")
             signals = {k: v[:n] for k, v in signals.items()}
             t_last = float(signals["t"][-1])
             events = _salvage_events(h5, t_last)

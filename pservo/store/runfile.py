@@ -387,12 +387,12 @@ def estimate_bytes(samples: int, events: int = 0, header_bytes: int = 0, chunk: 
     return int(samples) * len(SIGNALS) * 8 + 64 * chunks + 300 * int(events) + int(header_bytes) + 40_000
 
 
-def reserve_bytes(chunk: int) -> int:
+def reserve_bytes(chunk: int, batch_bytes: int = 0) -> int:
     """Bytes the writer keeps reserved past the data (see :class:`_GuardedIO`): the
-    next block (a new chunk of every signal, index nodes, events in the heap) and
-    the run's last writes (the centring sample, the stop event, metrics, status),
-    twice over."""
-    block = len(SIGNALS) * (int(chunk) * 8 + 1024) + 16_384
+    next write (``batch_bytes`` of samples, new chunks of every signal, index
+    nodes, events in the heap) and the run's last writes (the centring sample,
+    the stop event, metrics, status), twice over."""
+    block = max(int(batch_bytes), len(SIGNALS) * int(chunk) * 8) + len(SIGNALS) * (int(chunk) * 8 + 1024) + 16_384
     return 2 * block + 65_536
 
 
@@ -409,7 +409,8 @@ class RunFile:
     the cause and :meth:`close` writes nothing more to a file that failed.
     """
 
-    def __init__(self, h5: h5py.File, path: Path, io: _GuardedIO | None = None, chunk: int = DEFAULT_CHUNK):
+    def __init__(self, h5: h5py.File, path: Path, io: _GuardedIO | None = None, chunk: int = DEFAULT_CHUNK,
+                 batch_bytes: int = 0):
         self._h5 = h5
         self._io = io
         self.path = Path(path)
@@ -418,7 +419,7 @@ class RunFile:
         self.closed = False
         self.fault: str | None = None  #: why the file could take no more (None: it could)
         self._pending: list = []
-        self.reserve_bytes = reserve_bytes(chunk)
+        self.reserve_bytes = reserve_bytes(chunk, batch_bytes)
         # The datasets stay open while the file is: opening one by path costs ~50 us,
         # and closing it drops its chunk cache, so that the next write of a partial
         # chunk read it back from disk first (a pread per write).
@@ -442,6 +443,7 @@ class RunFile:
         compress: bool = True,
         expected_samples: int | None = None,
         expected_events: int = 0,
+        batch_bytes: int = 0,
     ) -> RunFile:
         """A new run file in ``runs_dir`` with status ``running``, flushed to disk.
 
@@ -451,6 +453,7 @@ class RunFile:
         deflate (level 1) with byte shuffle on the signals. ``expected_samples``:
         refuse (BadInput) before creating anything when a file of that many
         samples (:func:`estimate_bytes`) would not fit in the free space.
+        ``batch_bytes``: the most sample bytes one write carries (the reserve kept ahead).
         """
         if kind not in KINDS:
             raise BadInput(f"unknown run kind {kind!r}; expected one of {', '.join(KINDS)}")
@@ -459,7 +462,7 @@ class RunFile:
         header = [to_json(v) for v in (device, rig, protocol, controller, attrs or {})] + [command_line]
         header_bytes = sum(len(text.encode("utf-8", "replace")) for text in header)
         if expected_samples is not None:
-            need = estimate_bytes(expected_samples, expected_events, header_bytes, chunk) + reserve_bytes(chunk)
+            need = estimate_bytes(expected_samples, expected_events, header_bytes, chunk) + reserve_bytes(chunk, batch_bytes)
             free = free_bytes(runs_dir)
             if need > free:
                 raise BadInput(
@@ -515,7 +518,7 @@ class RunFile:
             metrics.attrs["units"] = to_json(METRIC_UNITS)
             h5.flush()
             io.commit()
-            run = cls(h5, path, io, chunk)
+            run = cls(h5, path, io, chunk, batch_bytes)
             run.check_storage()
         except BaseException as exc:
             h5.close()
