@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import tempfile
 import time
 
 import numpy as np
@@ -82,6 +83,41 @@ def main() -> None:
     dev = open_device("sim", seed=0)
     rows.append(("sim device, runner loop: read, command, advance(1 ms)", "0.1 ms", best_rate(p_loop(dev, 5.0), 5.0)))
 
+    # The runner's own tick (issue 12): `track --ref sine` with the shipped fopid on sim, the whole loop
+    # (safety checks, controller, valve, recording, the run file), against the kernel and the controller
+    # alone in this same run. Per tick: the CPU time of a 14 s run minus a 2 s one (the set-up cancels).
+    from pservo.controllers import load_controller
+    from pservo.runner import run_track
+
+    controller = load_controller("fopid", TS)
+    tmp = tempfile.mkdtemp()
+    run_track("sine", controller, duration=1.0, device="sim", runs_dir=tmp, seed=1)  # first-time costs
+
+    def track_cpu(duration):
+        best = (float("inf"), 0.0, 0)
+        for _ in range(REPEATS):
+            w0, c0 = time.perf_counter(), time.process_time()
+            res = run_track("sine", controller, duration=duration, device="sim", runs_dir=tmp, seed=1)
+            cpu, wall = time.process_time() - c0, time.perf_counter() - w0
+            if cpu < best[0]:
+                best = (cpu, wall, res.summary["samples"])
+        return best
+
+    c14, w14, n14 = track_cpu(14.0)
+    c2, w2, n2 = track_cpu(2.0)
+    tick = (c14 - c2) / (n14 - n2)
+    state = kernel.pack_state(ref.initial_state(params, 0.3, 0.0))
+    controller.reset(measurement=0.3, output=0.0)
+
+    def kernel_and_controller():
+        for k in range(5000):
+            u = controller.update(0.3 + 0.01 * ((k // 500) % 2), 0.3)
+            kernel.advance(state, par, u / 5.0, 10, 1e-4)
+
+    kc_wall, kc_cpu = best_rate(kernel_and_controller, 5.0)
+    rows.append(("kernel + fopid update alone (1 ms)", "0.1 ms", (kc_wall, kc_cpu)))
+    rows.append(("runner: track --ref sine, fopid, whole loop (14 s - 2 s runs)", "0.1 ms", (TS / (w14 - w2) * (n14 - n2) if w14 > w2 else float("nan"), TS / tick)))
+
     for spec, how in (("model:H", "ZOH state recursion"), ("model:H_fo", "superposition, history grows")):
         try:
             rate = best_rate(lambda: p_loop(open_device(spec, seed=0), 14.0)(), 14.0)
@@ -108,6 +144,10 @@ def main() -> None:
         table.add_row(name, step, f"{wall:,.0f}" if ok else "-", f"{cpu:,.0f}" if ok else "-", f"{1e6 * TS / cpu:.1f}" if ok else "-")
     console = Console(width=130)
     console.print(table)
+    kc_tick = 1e6 * TS / kc_cpu
+    console.print(f"runner tick {tick * 1e6:.2f} us (CPU) = {tick * 1e6 / kc_tick:.2f} x kernel + fopid ({kc_tick:.2f} us); "
+                  f"goal <= 2 x. Whole 14 s run: {n14 * TS / w14:.0f} x real time wall "
+                  f"({n14 * TS / c14:.0f} x per CPU s, set-up included); goal >= 150 x")
     console.print(f"start-up (fresh process: import, open_device('sim'), first advance): {startup:.2f} s wall")
     console.print(f"load average now: {', '.join(f'{x:.2f}' for x in os.getloadavg())} (2 cores shared)")
 

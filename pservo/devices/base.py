@@ -70,7 +70,10 @@ class Device(ABC):
     def command(self, valve_v: float) -> float:
         """Command the valve (absolute V); clamped to the valve range, NaN -> centre.
         Returns the command actually sent."""
-        volts = self.valve.clamp(float(valve_v))
+        volts = float(valve_v)
+        valve = self.valve
+        if not valve.min_v <= volts <= valve.max_v:  # outside, or NaN: the clamp decides (the runner calls this every sample)
+            volts = valve.clamp(volts)
         self._write(volts)
         self.last_command_v = volts
         return volts

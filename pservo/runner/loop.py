@@ -263,7 +263,8 @@ def run_loop(
     # the per-sample calls, bound once (the tick's own cost is the point on a simulator)
     read = device.read_values
     command = device.command
-    advance = device.advance if device.virtual_clock else None
+    # Device.advance is "the hook, on a virtual clock"; bound here to the hook itself
+    advance = device._advance if device.virtual_clock else None
     update = controller.update
     stuck = monitor.stuck.update
     check = monitor.check_values
@@ -298,14 +299,15 @@ def run_loop(
                 u = update(r, x)
                 if u - u != 0.0:  # NaN or infinite
                     raise SafetyStop(f"the controller's output is not finite ({u!r})")
-                v = command(centre + u)
+                wanted = centre + u
+                v = command(wanted)
                 last_valve = v
                 extend((x, v, p1, p2, late))
-                if u <= u_min or u >= u_max or v != centre + u:
+                if u <= u_min or u >= u_max or v != wanted:
                     saturated += 1
                     if not in_sat and sat_events < MAX_SATURATION_EVENTS:
                         sat_events += 1
-                        events.append((k * ts, "saturation", f"valve command {centre + u:.3f} V saturated, sent {v:.3f} V"))
+                        events.append((k * ts, "saturation", f"valve command {wanted:.3f} V saturated, sent {v:.3f} V"))
                     in_sat = True
                 else:
                     in_sat = False

@@ -175,9 +175,10 @@ class StuckDetector:
         the reason text if the sensor is stuck, else None."""
         if position_m != self._last:
             self._last = position_m
-            self._pending.clear()
-            self._sum = 0.0
-            self.samples = 0
+            if self.samples:
+                self._pending.clear()
+                self._sum = 0.0
+                self.samples = 0
             return None
         self.samples += 1
         u = last_valve_v - self.centre_v
