@@ -272,6 +272,7 @@ def run_loop(
     lo, hi, max_err, watchdog = lim.position_min_m, lim.position_max_m, lim.max_error_m, lim.watchdog_s
     wait = clock.wait
     countdown = block
+    refs, ref_base, ref_end = [], 0, 0
     perf_counter = time.perf_counter
     gc_was_enabled = gc.isenabled()
     try:
@@ -288,7 +289,10 @@ def run_loop(
                     mark_i += 1
                     next_mark = mark_at[mark_i]
                 x, p1, p2, age = read()
-                r = reference[k]
+                if k >= ref_end:  # the set points as Python floats, a block at a time
+                    refs = reference[k:k + 4096].tolist()
+                    ref_base, ref_end = k, k + len(refs)
+                r = refs[k - ref_base]
                 # The safety checks (SafetyMonitor.check_values): the full check runs, and
                 # decides, whenever this shortcut for "all fine" does not hold.
                 if not (x - x == 0.0 and age <= watchdog and lo <= x <= hi and -max_err <= r - x <= max_err):
@@ -427,7 +431,7 @@ def _stop(plan, device, runfile, state: _State, status, reason, hurry, saturated
         stop_event = (t, "stop", f"{status}: {reason}" if reason else status)
         k0 = state.written
         data = state.take()
-        last = np.array([[t], [plan.reference[min(k, plan.n - 1)]], [pos], [centre], [p1], [p2], [math.nan]])
+        last = np.array([[t], [float(plan.reference[min(k, plan.n - 1)])], [pos], [centre], [p1], [p2], [math.nan]])
         data = np.concatenate([data, last], axis=1)
         outcome.samples = k + 1
         state.note(k0, data)

@@ -22,7 +22,7 @@ are opened with ``realtime=False``.
 from __future__ import annotations
 
 import secrets
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -96,6 +96,56 @@ def _controller(spec, ts: float) -> Controller:
     return controller
 
 
+class JoinedReference:
+    """The set point of a plan with its approach: the approach's samples, then the
+    test's, without copying the test's (a 24 h reference at 1 kHz is 0.7 GB; two
+    copies would be 1.4 GB). What the runner needs of an array: ``size``,
+    ``len``, an index, a slice (a new array), ``np.asarray`` (a copy: avoid)."""
+
+    def __init__(self, lead: np.ndarray, rest: np.ndarray):
+        self.lead, self.rest = np.asarray(lead, dtype=float), np.asarray(rest, dtype=float)
+        self.size = self.lead.size + self.rest.size
+        self.shape = (self.size,)
+        self.ndim = 1
+        self.dtype = np.dtype(float)
+
+    def __len__(self) -> int:
+        return self.size
+
+    def __getitem__(self, index):
+        m = self.lead.size
+        if isinstance(index, slice):
+            start, stop, step = index.indices(self.size)
+            if step != 1:
+                return np.asarray(self)[index]
+            if stop <= start:
+                return np.empty(0)
+            if stop <= m:
+                return self.lead[start:stop].copy()
+            if start >= m:
+                return self.rest[start - m:stop - m].copy()
+            return np.concatenate([self.lead[start:], self.rest[:stop - m]])
+        k = int(index)
+        if k < 0:
+            k += self.size
+        if not 0 <= k < self.size:
+            raise IndexError(f"sample {index} of {self.size}")
+        return self.lead[k] if k < m else self.rest[k - m]
+
+    def __array__(self, dtype=None, copy=None):
+        out = np.concatenate([self.lead, self.rest])
+        return out if dtype is None else out.astype(dtype)
+
+
+def _with_approach(plan: Plan, start_m: float) -> Plan:
+    """``plan.with_approach(start_m)`` with the test's reference not copied: the
+    result's reference is a :class:`JoinedReference` of the approach and it."""
+    probe = replace(plan, reference=np.empty(0))
+    full = probe.with_approach(start_m)  # the approach alone, every index shifted
+    full.reference = JoinedReference(full.reference, plan.reference)
+    return full
+
+
 def execute_plan(
     plan: Plan,
     *,
@@ -138,13 +188,12 @@ def execute_plan(
                 raise BadInput(f"the device steps {step:g} s per sample (lockstep), the run's sample time is {plan.ts:g} s")
             start = dev.read().position
             check_start(start, rig.limits)
-            full = plan.with_approach(start)
+            full = _with_approach(plan, start)
             check_plan(full.reference, rig.limits,
                        f"the {plan.kind} reference, with the approach to its start at {plan.start_m:.6g} m,")
             if full.n > MAX_SAMPLES:
                 raise BadInput(f"the run would record {full.n} samples, more than {MAX_SAMPLES}: "
                                f"shorten it or use a longer --ts")
-            plan.reference = full.reference[full.n - plan.n:]  # one copy of the reference in memory, not two
             paced = realtime or not dev.virtual_clock
             if stop.requested:  # interrupted while the device opened: nothing recorded, nothing moved
                 raise KeyboardInterrupt(stop.reason)

@@ -53,7 +53,8 @@ class SafetyStop(Exception):
 def check_plan(reference: np.ndarray, limits: SafetyLimits, what: str = "the reference") -> None:
     """BadInput if the set point leaves the soft limits, is not finite, or
     jumps by more than ``max_error_m`` between two samples."""
-    reference = np.asarray(reference, dtype=float)
+    if not hasattr(reference, "size") or not hasattr(reference, "__getitem__"):
+        reference = np.asarray(reference, dtype=float)  # an array, or a runner's JoinedReference (sliced below)
     if reference.size == 0:
         raise BadInput(f"{what} is empty")
     # In blocks (bounded temporaries: a 24 h reference has 86 million samples); a block
@@ -61,7 +62,7 @@ def check_plan(reference: np.ndarray, limits: SafetyLimits, what: str = "the ref
     lo, hi, jump, finite = math.inf, -math.inf, 0.0, True
     step = 1 << 16
     for k0 in range(0, reference.size, step):
-        part = reference[k0:k0 + step + 1]
+        part = np.asarray(reference[k0:k0 + step + 1], dtype=float)
         if not np.isfinite(part).all():
             finite = False
             break
