@@ -173,6 +173,11 @@ def test_damaged_run_files_are_bad_input(tmp_path):
     assert len(results) == 4 * len(files)
     for command, f, code, err, out in results:
         lines = err.strip().splitlines()
+        if command == "report":  # issue 10: the damaged file is listed as unreadable with its reason, exit 1
+            assert code == 1 and len(lines) == 1, (command, f, code, err)
+            assert lines[0].startswith("pservo: error: 1 of 1 run files unreadable: ") and f in lines[0], lines[0]
+            assert "unreadable" in out and ("not a readable HDF5 run file" in lines[0] or "damaged run file" in lines[0])
+            continue
         assert code == 2 and len(lines) == 1, (command, f, code, err)
         assert lines[0].startswith(f"pservo: error: {f}") and ("not a readable HDF5 run file" in lines[0]
                                                                 or "damaged run file" in lines[0]), lines[0]
