@@ -7,6 +7,14 @@ controller C (exact: :mod:`pservo.fractional.timeresp`); csv columns ``t,y``.
 ``bode SYSTEM``: the exact frequency response of a model or a controller; with
 ``--ts`` (controllers) also that of the real-time discrete implementation;
 csv columns ``w,mag_db,phase_deg`` then ``mag_db_impl,phase_deg_impl``.
+
+``margins PLANT --controller C``: gain and phase margins with their crossover
+frequencies, Ms and where it peaks, the closed-loop bandwidth and the Nyquist
+verdict of the loop L = P C (exact for fractional orders and dead time:
+:mod:`pservo.fractional.margins`).
+
+``nyquist PLANT --controller C``: L(jw) as csv (``w,re,im``) or a plot with the
+unit circle and the Ms circle.
 """
 
 from __future__ import annotations
@@ -14,12 +22,16 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
-import numpy as np
 
 from pservo.cli.context import AppContext, plain, refuse_directory
 from pservo.errors import BadInput, PservoError
+from pservo.store.schema import is_file
+
+if TYPE_CHECKING:
+    import numpy as np  # imported by the commands (start-up, issue 12)
 
 FORMATS = ["table", "csv", "json"]
 #: Rows shown by ``--format table`` (csv and json give every sample).
@@ -52,9 +64,17 @@ def _is_controller_spec(spec: str) -> bool:
     text = spec.strip()
     if text in SHIPPED_CONTROLLERS:
         return True
-    if text.endswith(".toml") or Path(text).is_file():
+    if text.endswith(".toml") or is_file(text):
         return "type" in read_toml(Path(text), "model or controller")
     return False
+
+
+def _finite(values, what: str, hint: str = "") -> None:
+    """BadInput if a computed response is not finite (coefficients or orders so
+    extreme that float64 overflows): printing nan or inf is no result."""
+    bad = ~np.isfinite(np.asarray(values, dtype=float))
+    if bad.any():
+        raise BadInput(f"{what} is not finite at {int(bad.sum())} of {bad.size} points: it overflows float64{hint}")
 
 
 def _number(x: float) -> str:
@@ -65,7 +85,7 @@ def _json_number(x: float):
     return float(x) if math.isfinite(x) else None
 
 
-def _emit(app: AppContext, fmt: str, columns: dict[str, np.ndarray], meta: dict, title: str) -> None:
+def _emit(app: AppContext, fmt: str, columns: dict[str, "np.ndarray"], meta: dict, title: str) -> None:
     names = list(columns)
     n = len(columns[names[0]])
     if fmt == "csv":
@@ -106,6 +126,8 @@ def _emit(app: AppContext, fmt: str, columns: dict[str, np.ndarray], meta: dict,
 def response_cmd(app: AppContext, plant: str, controller, kind: str, t_end: float, dt: float, fmt: str, plot):
     """Response of a model PLANT (file, G/H/H_fo or expression) to a unit input,
     or of its unity-feedback loop with --controller. Exact (Laplace inversion)."""
+    import numpy as np
+
     from pservo.fractional.stability import is_stable
     from pservo.fractional.timeresp import response
     from pservo.store.modelfile import resolve_model
@@ -115,11 +137,16 @@ def response_cmd(app: AppContext, plant: str, controller, kind: str, t_end: floa
     _positive("--dt", dt)
     if dt > t_end:
         raise BadInput(f"--dt {dt:g} s is longer than --t-end {t_end:g} s")
+    if t_end / dt > 10_000_000:  # before counting: t_end / dt may be 1e300
+        raise BadInput(f"{t_end / dt + 1:.6g} samples is too many (at most 10 000 000): raise --dt or lower --t-end")
     n = int(math.floor(t_end / dt * (1 + 1e-12))) + 1
-    if n > 10_000_000:
-        raise BadInput(f"{n} samples is too many (at most 10 000 000): raise --dt or lower --t-end")
     tf = resolve_model(plant).tf
     system = tf
+    if controller is not None and tf.has_delay:
+        raise BadInput(
+            f"the loop around {tf} has a dead time: its closed loop is not a transfer function in s, so it has no "
+            "exact inversion here ('pservo margins' gives its stability; sampled loops simulate it)"
+        )
     if controller is not None:
         system = (tf * _controller_tf(controller)).feedback()
     if controller is not None:
@@ -129,7 +156,9 @@ def response_cmd(app: AppContext, plant: str, controller, kind: str, t_end: floa
         except PservoError:
             pass  # the verdict is a courtesy; the response below is what was asked
     t = dt * np.arange(n)
-    y = response(system, t, kind)
+    with np.errstate(all="ignore"):  # an overflow is reported below, as bad input
+        y = response(system, t, kind)
+    _finite(y[1:], f"the {kind} response of {system} after t = 0")  # at 0+ it may be singular (inf, shown as such)
     meta = {"system": str(system), "input": kind, "dt": dt, "t_end": float(t[-1])}
     _emit(app, fmt, {"t": t, "y": y}, meta, f"{kind} response of {system}")
     if plot is not None:
@@ -153,6 +182,8 @@ def response_cmd(app: AppContext, plant: str, controller, kind: str, t_end: floa
 def bode_cmd(app: AppContext, system_spec: str, w_min: float, w_max: float, points: int, ts, fmt: str, plot):
     """Exact frequency response of a model or a controller (pid, fopid, file or
     expression); with --ts also that of the controller's discrete implementation."""
+    import numpy as np
+
     from pservo.store.modelfile import resolve_model
 
     refuse_directory(system_spec, "a model or controller file or expression")
@@ -170,7 +201,7 @@ def bode_cmd(app: AppContext, system_spec: str, w_min: float, w_max: float, poin
         from pservo.store.modelfile import SHIPPED_MODELS
 
         spec = system_spec.strip()
-        if spec in SHIPPED_MODELS or (Path(spec).is_file() and not _is_controller_spec(spec)):
+        if spec in SHIPPED_MODELS or (is_file(spec) and not _is_controller_spec(spec)):
             raise BadInput(f"--ts applies to controllers (pid, fopid, a controller file or a sum of k*s^a); {spec} is a model")
         ctrl = load_controller(system_spec, ts=ts)
         tf = ctrl.ideal_tf()
@@ -188,7 +219,12 @@ def bode_cmd(app: AppContext, system_spec: str, w_min: float, w_max: float, poin
         tf = _controller_tf(system_spec)
     else:
         tf = resolve_model(system_spec).tf
-    mag, phase = tf.bode(w)
+    if not tf.num:
+        raise BadInput(f"the system {system_spec.strip()!r} is 0: its gain in dB is -inf at every frequency")
+    with np.errstate(all="ignore"):  # an overflow is reported below, as bad input
+        mag, phase = tf.bode(w)
+    _finite(mag, f"the frequency response of {tf}")
+    _finite(phase, f"the frequency response of {tf}")
     columns = {"w": w, "mag_db": mag, "phase_deg": phase}
     if impl is not None:
         columns.update({"mag_db_impl": impl[0], "phase_deg_impl": impl[1]})
@@ -203,4 +239,97 @@ def bode_cmd(app: AppContext, system_spec: str, w_min: float, w_max: float, poin
         app.err.print(f"plot: {plain(plot)}")
 
 
-COMMANDS: list = [response_cmd, bode_cmd]
+def _loop_tf(plant: str, controller):
+    from pservo.store.modelfile import resolve_model
+
+    refuse_directory(plant, "a model file or expression")
+    tf = resolve_model(plant).tf
+    loop = tf if controller is None else tf * _controller_tf(controller)
+    if loop.relative_degree < 0:
+        raise BadInput(f"the loop {loop} is improper (relative degree {loop.relative_degree:g}): no margins")
+    return loop
+
+
+_MARGIN_ROWS = [
+    ("gain_margin", "gain margin", ""),
+    ("gain_margin_db", "gain margin", "dB"),
+    ("phase_crossover", "phase crossover", "rad/s"),
+    ("phase_margin_deg", "phase margin", "deg"),
+    ("gain_crossover", "gain crossover", "rad/s"),
+    ("ms", "Ms (max |S|)", ""),
+    ("ms_frequency", "Ms at", "rad/s"),
+    ("bandwidth", "closed-loop bandwidth (-3 dB)", "rad/s"),
+    ("delay", "dead time", "s"),
+    ("open_loop_rhp_poles", "open-loop poles in Re s > 0", ""),
+    ("closed_loop_rhp_poles", "closed-loop poles in Re s > 0", ""),
+    ("closed_loop_stable", "closed loop stable", ""),
+]
+
+
+@click.command("margins")
+@click.argument("plant", metavar="PLANT")
+@click.option("--controller", "controller", metavar="C",
+              help="The controller C of the loop L = P C: pid, fopid, a controller file or a sum of k*s^a (none: L = PLANT).")
+@click.option("--format", "fmt", type=click.Choice(FORMATS), default="table", show_default=True)
+@click.pass_obj
+def margins_cmd(app: AppContext, plant: str, controller, fmt: str):
+    """Gain and phase margins, Ms, bandwidth and Nyquist stability of the loop
+    PLANT x C under unity negative feedback; exact for fractional orders and
+    dead time exp(-T*s)."""
+    from pservo.fractional.margins import margins
+
+    loop = _loop_tf(plant, controller)
+    m = margins(loop).as_dict()
+    if fmt == "json":
+        out = {"loop": str(loop)}
+        out.update({k: (v if isinstance(v, (bool, int)) else _json_number(float(v))) for k, v in m.items()})
+        click.echo(json.dumps(out))
+    elif fmt == "csv":
+        names = [k for k, _, _ in _MARGIN_ROWS]
+        click.echo(",".join(names))
+        click.echo(",".join(str(m[k]).lower() if isinstance(m[k], bool) else (str(m[k]) if isinstance(m[k], int) else _number(float(m[k]))) for k in names))
+    else:
+        from rich.table import Table
+
+        table = Table(title=f"margins of L = {loop}")
+        table.add_column("quantity")
+        table.add_column("value", justify="right")
+        table.add_column("unit")
+        for key, label, unit in _MARGIN_ROWS:
+            v = m[key]
+            text = ("yes" if v else "NO") if isinstance(v, bool) else (str(v) if isinstance(v, int) else f"{float(v):.6g}")
+            table.add_row(label, text, unit)
+        app.out.print(table)
+    if not m["closed_loop_stable"]:
+        app.err.print(f"[yellow]note:[/] the closed loop is not stable ({m['closed_loop_rhp_poles']} poles in Re s > 0)")
+
+
+@click.command("nyquist")
+@click.argument("plant", metavar="PLANT")
+@click.option("--controller", "controller", metavar="C",
+              help="The controller C of the loop L = P C: pid, fopid, a controller file or a sum of k*s^a (none: L = PLANT).")
+@click.option("--points", type=click.IntRange(min=10, max=1_000_000), default=2000, show_default=True,
+              help="Log-spaced frequencies.")
+@click.option("--format", "fmt", type=click.Choice(FORMATS), default="table", show_default=True)
+@click.option("--plot", type=click.Path(dir_okay=False, path_type=Path), metavar="FILE",
+              help="Also draw it (PNG) with the unit circle and the Ms circle.")
+@click.pass_obj
+def nyquist_cmd(app: AppContext, plant: str, controller, points: int, fmt: str, plot):
+    """Nyquist curve L(jw) of the loop PLANT x C (exact, dead time included):
+    csv columns w,re,im; --plot draws the unit circle and the Ms circle."""
+    from pservo.fractional.margins import margins, nyquist_curve
+
+    _check_plot(plot)
+    loop = _loop_tf(plant, controller)
+    w, h = nyquist_curve(loop, points)
+    m = margins(loop)
+    meta = {"loop": str(loop), "ms": _json_number(float(m.ms)), "closed_loop_stable": m.stable}
+    _emit(app, fmt, {"w": w, "re": h.real, "im": h.imag}, meta, f"Nyquist curve of L = {loop}")
+    if plot is not None:
+        from pservo.analysis.nyquistplot import nyquist_figure
+
+        nyquist_figure(h, plot, float(m.ms), title=f"L = {loop}")
+        app.err.print(f"plot: {plain(plot)}")
+
+
+COMMANDS: list = [response_cmd, bode_cmd, margins_cmd, nyquist_cmd]

@@ -19,7 +19,14 @@ fewer where ``tolerance_db`` / ``tolerance_deg`` are already met), ``derivative_
 Grunwald-Letnikov) and, to match the sampled loop to a known plant
 (:mod:`pservo.controllers.redesign`), ``loop_plant`` (an expression),
 ``loop_tolerance_db`` and ``loop_t_end`` (s). See :mod:`pservo.controllers.realise` for the methods and
-the defaults, chosen by measurement.
+the defaults, chosen by measurement. A ``[realisation]`` table (the stored
+design, :mod:`pservo.controllers.realisation`) is read apart; the format of
+the whole file is docs/controllers.md.
+
+Every number must be finite and in its stated range (:func:`check_number`:
+gains and [implementation] numbers within 1e12 in magnitude, ``ts`` in
+:data:`TS_RANGE`, orders in (0, 2), ...). This module validates only: it
+imports none of the design code (realise.py, redesign.py, scipy).
 """
 
 from __future__ import annotations
@@ -30,10 +37,79 @@ from pathlib import Path
 
 from pservo.errors import BadInput
 from pservo.fractional import FOTF
+from pservo.store.schema import Num
+
+#: the stated range and unit of every number of a controller file (pservo.store.schema);
+#: the checks below add those between keys (lam, mu in (0, 2) for fopid, u_min < u_max, ...)
+GAIN_RANGE = 1e6
+RANGES = {
+    "kp": Num("V/m", -GAIN_RANGE, GAIN_RANGE),
+    "ki": Num("V/(m s^lam)", -GAIN_RANGE, GAIN_RANGE),
+    "kd": Num("V s^mu/m", -GAIN_RANGE, GAIN_RANGE),
+    "lam": Num("", -2.0, 2.0),
+    "mu": Num("", -2.0, 2.0),
+    "ts": Num("s", 1e-5, 0.1, why="the sample time must be 10 us .. 100 ms"),
+    "u_min": Num("V", -15.0, 15.0),
+    "u_max": Num("V", -15.0, 15.0),
+}
+IMPLEMENTATION_RANGES = {
+    "w_low": Num("rad/s", 0.0, 1e7, low_open=True),
+    "w_high": Num("rad/s", 0.0, 1e7, low_open=True),
+    "derivative_filter": Num("rad/s", 0.0, 1e7),
+    "high_gain_cap": Num("", 1.0, 1e6),
+    "tolerance_db": Num("dB", 0.0, 60.0),
+    "tolerance_deg": Num("deg", 0.0, 180.0),
+    "loop_tolerance_db": Num("dB", 0.0, 60.0),
+    "loop_t_end": Num("s", 0.0, 100.0, low_open=True),
+    "order": Num("", 1, 100_000, integer=True),
+    "memory": Num("samples", 0, 100_000, integer=True),
+}
 
 DEFAULT_TS = 1e-3  #: s
+#: Sample times a controller file may give (s): the runner's range (pservo.protocols.files.TS_RANGE).
+TS_RANGE = (1e-5, 0.1)
+#: Largest magnitude of a gain or of an output limit: beyond it the numbers are a typo,
+#: and products with them overflow in the design.
+MAX_MAGNITUDE = 1e12
+#: Most samples a loop redesign simulates (its recursion is O(n^2)).
+MAX_SAMPLES = 20000
 DEFAULT_U_MIN = -5.0  #: V relative to centre (valve 0 V)
 DEFAULT_U_MAX = 5.0  #: V relative to centre (valve 10 V)
+
+def parse_plant(text: str):
+    """The plant of a loop redesign: a strictly proper transfer function (BadInput otherwise)."""
+    from pservo.fractional import parse
+
+    try:
+        plant = parse(text)
+    except BadInput as exc:
+        raise BadInput(f"implementation loop_plant {text!r}: {exc}") from None
+    if not plant.is_strictly_proper:
+        raise BadInput(f"implementation loop_plant {text!r} must be strictly proper (a plant, not a controller)")
+    return plant
+
+
+def check_number(what: str, value, low: float | None = None, high: float | None = None,
+                 low_open: bool = False, high_open: bool = False) -> float:
+    """``value`` as a float if it is a finite real number in the stated range
+    (closed unless ``*_open``), else BadInput naming ``what`` and the range."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise BadInput(f"{what} must be a finite number, got {value!r}")
+    x = float(value)
+    below = low is not None and (x <= low if low_open else x < low)
+    above = high is not None and (x >= high if high_open else x > high)
+    if below or above:
+        lo = "" if low is None else ("(" if low_open else "[") + f"{low:g}"
+        hi = "" if high is None else f"{high:g}" + (")" if high_open else "]")
+        if low is None:
+            rng = f"{'<' if high_open else '<='} {high:g}"
+        elif high is None:
+            rng = f"{'>' if low_open else '>='} {low:g}"
+        else:
+            rng = f"in {lo}, {hi}"
+        raise BadInput(f"{what} must be {rng}, got {x:g}")
+    return x
+
 
 #: [implementation] keys that are real numbers.
 FLOAT_KEYS = (
@@ -82,9 +158,7 @@ class Implementation:
                 f"unknown implementation method {self.method!r} for a {kind} controller (known: {', '.join(allowed)})"
             )
         for name in FLOAT_KEYS:
-            value = getattr(self, name)
-            if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
-                raise BadInput(f"implementation {name} must be a finite number, got {value!r}")
+            check_number(f"implementation {name}", getattr(self, name), -MAX_MAGNITUDE, MAX_MAGNITUDE)
         if self.tolerance_db < 0 or self.tolerance_deg < 0:
             raise BadInput("implementation tolerances must be >= 0 (0: always use order states)")
         if not isinstance(self.loop_plant, str):
@@ -94,8 +168,6 @@ class Implementation:
                 raise BadInput(f"implementation loop_tolerance_db must be >= 0, got {self.loop_tolerance_db}")
             if self.loop_t_end <= 0:
                 raise BadInput(f"implementation loop_t_end must be > 0 s, got {self.loop_t_end}")
-            from pservo.controllers.redesign import MAX_SAMPLES, parse_plant
-
             parse_plant(self.loop_plant)
             if self.loop_t_end / ts + 1 > MAX_SAMPLES:
                 raise BadInput(
@@ -173,12 +245,13 @@ class ControllerParams:
     def check(self) -> None:
         if self.type not in TYPES:
             raise BadInput(f"unknown controller type {self.type!r} (known: pid, fopid, terms)")
-        for name in ("kp", "ki", "kd", "lam", "mu", "ts", "u_min", "u_max"):
-            value = getattr(self, name)
-            if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
-                raise BadInput(f"controller {name} must be a finite number, got {value!r}")
-        if self.ts <= 0:
+        for name in ("kp", "ki", "kd", "lam", "mu"):
+            check_number(f"controller {name}", getattr(self, name), -MAX_MAGNITUDE, MAX_MAGNITUDE)
+        for name in ("u_min", "u_max"):  # any finite limits (the loop redesign runs with +-1e300: none)
+            check_number(f"controller {name}", getattr(self, name))
+        if isinstance(self.ts, (int, float)) and not isinstance(self.ts, bool) and self.ts <= 0:
             raise BadInput(f"sample time ts must be positive, got {self.ts} s")
+        check_number("controller sample time ts (s)", self.ts, *TS_RANGE)
         if self.type == "fopid":
             for name in ("lam", "mu"):
                 value = getattr(self, name)
@@ -188,6 +261,7 @@ class ControllerParams:
             for k, a in self.terms:
                 if not (math.isfinite(k) and math.isfinite(a)):
                     raise BadInput(f"controller term {k}*s^{a} is not finite")
+                check_number(f"controller term {k}*s^{a}: the gain", k, -MAX_MAGNITUDE, MAX_MAGNITUDE)
                 if a != 0 and not 0 < abs(a) < 2:
                     raise BadInput(f"controller term {k}*s^{a}: order {abs(a)} is outside (0, 2)")
         if not self.u_min < self.u_max:
@@ -222,7 +296,8 @@ class ControllerParams:
         """From a parsed controller file; BadInput naming the file and key on any problem."""
         if not isinstance(data, dict):
             raise BadInput(f"{source}: not a table of keys")
-        known = {"type", "description", "kp", "ki", "kd", "lam", "mu", "terms", "ts", "u_min", "u_max", "derivative_on", "implementation"}
+        known = {"type", "description", "kp", "ki", "kd", "lam", "mu", "terms", "ts", "u_min", "u_max", "derivative_on", "implementation",
+                 "realisation"}  # [realisation]: the stored design (pservo.controllers.realisation), read apart
         unknown = sorted(set(data) - known)
         if unknown:
             raise BadInput(f"{source}: unknown key(s) {', '.join(unknown)}")
@@ -237,6 +312,9 @@ class ControllerParams:
         bad = sorted(set(impl_data) - impl_known)
         if bad:
             raise BadInput(f"{source}: unknown [implementation] key(s) {', '.join(bad)}")
+        for name, spec in IMPLEMENTATION_RANGES.items():  # a file's numbers: finite, in range
+            if name in impl_data:
+                spec.check(impl_data[name], name, f"{source} [implementation]")
         impl_values = dict(impl_data)
         for name in FLOAT_KEYS:
             if isinstance(impl_values.get(name), int) and not isinstance(impl_values.get(name), bool):
@@ -246,7 +324,7 @@ class ControllerParams:
         for k, v in values.items():
             if isinstance(v, bool) or not isinstance(v, (int, float)):
                 raise BadInput(f"{source}: {k} must be a number, got {v!r}")
-            values[k] = float(v)
+            values[k] = float(RANGES[k].check(v, k, source))
         terms: tuple = ()
         if kind == "terms" and "terms" in data:
             raw = data["terms"]
@@ -255,7 +333,8 @@ class ControllerParams:
                 for t in raw
             ):
                 raise BadInput(f"{source}: 'terms' must be a list of [k, a] number pairs")
-            terms = tuple((float(k), float(a)) for k, a in raw)
+            terms = tuple((RANGES["kp"].check(k, "terms gain", source), Num("").check(a, "terms order", source))
+                          for k, a in raw)
         elif "terms" in data:
             raise BadInput(f"{source}: 'terms' is only for type \"terms\"")
         if kind == "terms" and any(k in data for k in ("kp", "ki", "kd", "lam", "mu")):
@@ -270,6 +349,7 @@ class ControllerParams:
                 f"a {kind} controller needs {', '.join(REQUIRED_KEYS[kind])}"
                 + (" (write a zero gain as 0)" if kind != "terms" else "")
             )
+        # (the ranges are the file's: the library may go beyond, e.g. redesign.py's unclamped u_min/u_max)
         params = cls(
             type=kind,
             terms=terms,

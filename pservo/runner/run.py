@@ -165,7 +165,6 @@ def execute_plan(
     ``controller``: a spec or a Controller; None: the plan's spec. ``watch(full)``:
     the samples of the plan with its approach whose values ``finish(full, watched)`` needs."""
     seed = draw_seed() if seed is None else int(seed)
-    runs_dir = ensure_runs_dir(runs_dir)
     control = _controller(plan.controller if controller is None else controller, plan.ts)
     if isinstance(device, Device):
         rig = getattr(device, "rig", None)
@@ -198,6 +197,7 @@ def execute_plan(
             if stop.requested:  # interrupted while the device opened: nothing recorded, nothing moved
                 raise KeyboardInterrupt(stop.reason)
             watch = watch(full) if watch is not None else ()
+            runs_dir = ensure_runs_dir(runs_dir)  # made here: bad input before this leaves no folder behind
             runfile = RunFile.create(
                 runs_dir,
                 plan.kind,
