@@ -172,12 +172,12 @@ def _eio_in_new_space(after_bytes: int, log: list | None = None):
 
 
 def test_a_failing_write_stops_the_run_and_keeps_what_was_flushed(tmp_path, monkeypatch):
-    """EIO on a write into new space once 1 MB is on disk (a write or more): the run stops at
+    """EIO on a write into new space once 2 MB are on disk (a simulation writes at most 1.1 MB at once): the run stops at
     the end of that block, the file is not touched again; what was on disk
     before reads with plain h5py (the status could not be written: interrupted)."""
     real = os.pwrite
     watched = _Watched()
-    pwrite = _eio_in_new_space(1_000_000, watched.log)
+    pwrite = _eio_in_new_space(2_000_000, watched.log)
 
     monkeypatch.setattr(runfile_mod.os, "pwrite", pwrite)
     result = _track(tmp_path, watched, duration=60.0)
@@ -202,7 +202,7 @@ def test_cli_one_line_for_a_failing_write(tmp_path):
         "import errno, os, sys\n"
         "import pservo.store.runfile as m\n"
         "from tests.test_storage_faults import _eio_in_new_space\n"
-        "m.os.pwrite = _eio_in_new_space(1_000_000)\n"
+        "m.os.pwrite = _eio_in_new_space(2_000_000)\n"
         "from pservo.cli.main import main\n"
         f"sys.argv = ['pservo', '--runs', {str(tmp_path)!r}, '--seed', '1', 'track', '--ref', 'sine', '--controller', '4', '--duration', '60']\n"
         "main()\n"
