@@ -384,7 +384,13 @@ class _State:
 
     def note(self, k0: int, data: np.ndarray) -> None:
         k1 = k0 + data.shape[1]
-        self.metrics.add(k0, data)
+        # The metrics are summed over pieces aligned to whole blocks of the plan, whatever
+        # the writes (a simulation's depend on wall time): the same sums, to the last bit, every run.
+        a = k0
+        while a < k1:
+            b = min(k1, (a // self.block + 1) * self.block)
+            self.metrics.add(a, data[:, a - k0:b - k0])
+            a = b
         for i in self.watch:
             if k0 <= i < k1:
                 self.watched[i] = data[:, i - k0].copy()
