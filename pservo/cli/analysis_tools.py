@@ -219,7 +219,10 @@ def _robust_table(app: AppContext, result, crit: str, percentile: float, ms_max:
               help="Folder for figures: track and warm-up runs, step fit, Bode of the DFT fits (PNG).")
 @click.pass_obj
 def report_cmd(app: AppContext, runs, fmt, figures):
-    """Tables of runs in the paper's Table 1 layout (ISE per reference and controller)."""
+    """Tables of runs in the paper's Table 1 layout (ISE per reference and controller).
+
+    A run file that cannot be read is listed as unreadable with the reason;
+    the exit status is then 1."""
     from rich.table import Table
     from rich.text import Text
 
@@ -246,6 +249,12 @@ def report_cmd(app: AppContext, runs, fmt, figures):
 
         written = report_figures(runs, figures)
         app.err.print(f"{len(written)} figure(s) in {plain(figures)}")
+    bad = [r for r in rows if r["status"] == report.UNREADABLE]
+    if bad:  # the table of the others is out; scripts still notice
+        from pservo.errors import RunFailed
+
+        raise RunFailed(f"{len(bad)} of {len(rows)} run files unreadable: {bad[0]['reason']}"
+                        + (f" (and {len(bad) - 1} more, listed above)" if len(bad) > 1 else ""))
 
 
 @click.command("export")
@@ -277,6 +286,29 @@ def export_cmd(app: AppContext, run, fmt, output):
         click.echo(f"pservo: warning: {run} is an interrupted run (its writer died): exported as recorded", err=True)
     for path in paths:
         click.echo(str(path))
+
+
+@click.command("recover")
+@click.argument("run", type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path),
+              help="The new run file (default: <run>-recovered.h5 beside it).")
+@click.pass_obj
+def recover_cmd(app: AppContext, run, output):
+    """Salvage a truncated or damaged run file into a new one marked recovered.
+
+    \b
+    Every whole chunk of the signals that still lies in the file and reads
+    back is kept, up to the first that does not; all signals are cut to the
+    length they all reached; events up to the last sample kept. The damaged
+    file is not changed. Prints the new file's path; what was kept on stderr.
+    """
+    from pservo.store.recover import recover
+
+    path, summary = recover(run, output)
+    app.err.print(f"kept {summary['samples_kept']} of {summary['samples_in_index']} samples and "
+                  f"{summary['events_kept']} events from {plain(run)} ({summary['bytes']} of "
+                  f"{summary['bytes_expected']} bytes)")
+    click.echo(str(path))
 
 
 @click.command("demo")
@@ -345,4 +377,4 @@ class _DemoView:
         self._bar.refresh()
 
 
-COMMANDS: list = [fit_cmd, tune_cmd, report_cmd, export_cmd, demo_cmd]
+COMMANDS: list = [fit_cmd, tune_cmd, report_cmd, export_cmd, recover_cmd, demo_cmd]

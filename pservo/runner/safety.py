@@ -53,25 +53,35 @@ class SafetyStop(Exception):
 def check_plan(reference: np.ndarray, limits: SafetyLimits, what: str = "the reference") -> None:
     """BadInput if the set point leaves the soft limits, is not finite, or
     jumps by more than ``max_error_m`` between two samples."""
-    reference = np.asarray(reference, dtype=float)
+    if not hasattr(reference, "size") or not hasattr(reference, "__getitem__"):
+        reference = np.asarray(reference, dtype=float)  # an array, or a runner's JoinedReference (sliced below)
     if reference.size == 0:
         raise BadInput(f"{what} is empty")
-    if not np.isfinite(reference).all():
+    # In blocks (bounded temporaries: a 24 h reference has 86 million samples); a block
+    # overlaps the next by one sample, for the jumps between them.
+    lo, hi, jump, finite = math.inf, -math.inf, 0.0, True
+    step = 1 << 16
+    for k0 in range(0, reference.size, step):
+        part = np.asarray(reference[k0:k0 + step + 1], dtype=float)
+        if not np.isfinite(part).all():
+            finite = False
+            break
+        lo, hi = min(lo, float(part.min())), max(hi, float(part.max()))
+        if part.size > 1:
+            jump = max(jump, float(np.max(np.abs(np.diff(part)))))
+    if not finite:
         raise BadInput(f"{what} is not finite everywhere")
-    lo, hi = float(reference.min()), float(reference.max())
     if lo < limits.position_min_m or hi > limits.position_max_m:
         raise BadInput(
             f"{what} spans {lo:.6g}..{hi:.6g} m, outside the rig's soft limits "
             f"{limits.position_min_m:g}..{limits.position_max_m:g} m by "
             f"{max(limits.position_min_m - lo, hi - limits.position_max_m):.3g} m; refused before moving"
         )
-    if reference.size > 1:
-        jump = float(np.max(np.abs(np.diff(reference))))
-        if jump > limits.max_error_m:
-            raise BadInput(
-                f"{what} jumps by {jump:.4f} m in one sample, more than the rig's divergence bound "
-                f"max_error_m = {limits.max_error_m:g} m; use a smaller amplitude"
-            )
+    if reference.size > 1 and jump > limits.max_error_m:
+        raise BadInput(
+            f"{what} jumps by {jump:.4f} m in one sample, more than the rig's divergence bound "
+            f"max_error_m = {limits.max_error_m:g} m; use a smaller amplitude"
+        )
 
 
 def check_start(position_m: float, limits: SafetyLimits) -> None:
@@ -166,9 +176,10 @@ class StuckDetector:
         the reason text if the sensor is stuck, else None."""
         if position_m != self._last:
             self._last = position_m
-            self._pending.clear()
-            self._sum = 0.0
-            self.samples = 0
+            if self.samples:
+                self._pending.clear()
+                self._sum = 0.0
+                self.samples = 0
             return None
         self.samples += 1
         u = last_valve_v - self.centre_v
@@ -202,12 +213,20 @@ class SafetyMonitor:
 
     def check(self, sample: Sample, reference_m: float, last_valve_v: float) -> None:
         """Check one reading; ``last_valve_v`` the command in force while it was taken (absolute V)."""
-        x = sample.position
+        self.check_values(sample.position, sample.age, reference_m)
+        stuck = self.stuck.update(sample.position, last_valve_v)
+        if stuck is not None:
+            raise SafetyStop(stuck)
+
+    def check_values(self, x: float, age: float, reference_m: float) -> None:
+        """The checks of one reading but the stuck sensor's (position ``x`` m, its
+        ``age`` s): non-finite, watchdog, soft limits, divergence, in that order.
+        The loop calls it only when its shortcut for "all fine" does not hold."""
         lim = self.limits
         if not math.isfinite(x):
             raise SafetyStop(f"the sensor gave a non-finite position ({x!r})")
-        if sample.age > lim.watchdog_s:
-            raise SafetyStop(f"sensor watchdog: no new position for {sample.age * 1e3:.1f} ms (limit {lim.watchdog_s * 1e3:g} ms)")
+        if age > lim.watchdog_s:
+            raise SafetyStop(f"sensor watchdog: no new position for {age * 1e3:.1f} ms (limit {lim.watchdog_s * 1e3:g} ms)")
         if not lim.position_min_m <= x <= lim.position_max_m:
             raise SafetyStop(
                 f"left the soft limits: position {x:.4f} m outside {lim.position_min_m:g}..{lim.position_max_m:g} m"
@@ -215,6 +234,3 @@ class SafetyMonitor:
         error = reference_m - x
         if abs(error) > lim.max_error_m:
             raise SafetyStop(f"diverging loop: |reference - position| = {abs(error):.4f} m > max_error_m = {lim.max_error_m:g} m")
-        stuck = self.stuck.update(x, last_valve_v)
-        if stuck is not None:
-            raise SafetyStop(stuck)
