@@ -30,6 +30,10 @@ EXIT_ABORTED = 130
 _ts_option = click.option(
     "--ts", type=click.FloatRange(*TS_RANGE), metavar="SECONDS", help="Sample time (s); default the protocol's (1 ms)."
 )
+_view_option = click.option(
+    "--view", is_flag=True,
+    help="Show the run live in the browser: attaches to the `pservo view` of --runs, or starts one (URL on stderr).",
+)
 _protocol_option = click.option(
     "--protocol", metavar="NAME|FILE", help="A shipped protocol name or a protocol file (TOML); default the command's."
 )
@@ -131,8 +135,11 @@ def _finish(app: AppContext, result: RunResult, extra_rows=()) -> None:
         click.get_current_context().exit(EXIT_ABORTED)
 
 
-def _common(app: AppContext) -> dict:
+def _common(app: AppContext, view: bool = False) -> dict:
+    from pservo.cli.view_tools import observer_for
+
     return dict(
+        observer=observer_for(app, view),
         device=app.device,
         rig_path=app.rig,
         runs_dir=app.runs,
@@ -163,11 +170,12 @@ def _command_line() -> str:
 @click.option("--moves", type=click.IntRange(1, 10000), help="Number of random moves (default the protocol's, 40).")
 @_ts_option
 @_protocol_option
+@_view_option
 @click.pass_obj
-def warmup_cmd(app: AppContext, moves, ts, protocol):
+def warmup_cmd(app: AppContext, moves, ts, protocol, view):
     """Warm the rig up: dozens of random moves under a P loop (friction settles)."""
-    with _ProgressView(app, "warmup") as view:
-        result = run_warmup(moves=moves, ts=ts, protocol=protocol, progress=view, **_common(app))
+    with _ProgressView(app, "warmup") as bar:
+        result = run_warmup(moves=moves, ts=ts, protocol=protocol, progress=bar, **_common(app, view))
     errors = result.summary.get("final_errors_m", [])
     rows = []
     if errors:
@@ -191,11 +199,12 @@ def identify_group():
 @identify_group.command("step")
 @_ts_option
 @_protocol_option
+@_view_option
 @click.pass_obj
-def identify_step_cmd(app: AppContext, ts, protocol):
+def identify_step_cmd(app: AppContext, ts, protocol, view):
     """Point-to-point steps under the P loop of 4 V/m, recorded for the step fit."""
-    with _ProgressView(app, "identify step") as view:
-        result = run_identify("step", ts=ts, protocol=protocol, progress=view, **_common(app))
+    with _ProgressView(app, "identify step") as bar:
+        result = run_identify("step", ts=ts, protocol=protocol, progress=bar, **_common(app, view))
     _finish(app, result, [("steps", str(len(result.summary.get("steps", []))), "")])
 
 
@@ -205,12 +214,13 @@ def identify_step_cmd(app: AppContext, ts, protocol):
 @click.option("--amplitude", type=click.FloatRange(min=0, min_open=True), help="Square-wave amplitude (m).")
 @click.option("--period", type=click.FloatRange(min=0, min_open=True), help="Square-wave period (s): an even number of samples.")
 @click.option("--m", "m", type=click.IntRange(1, 1000), help="2M whole periods are recorded.")
+@_view_option
 @click.pass_obj
-def identify_dft_cmd(app: AppContext, ts, protocol, amplitude, period, m):
+def identify_dft_cmd(app: AppContext, ts, protocol, amplitude, period, m, view):
     """A square-wave set signal under the P loop, 2M whole periods in steady state for the DFT."""
-    with _ProgressView(app, "identify dft") as view:
+    with _ProgressView(app, "identify dft") as bar:
         result = run_identify("dft", ts=ts, protocol=protocol, amplitude=amplitude, period=period, m=m,
-                              progress=view, **_common(app))
+                              progress=bar, **_common(app, view))
     d = result.summary.get("dft", {})
     rows = [
         ("period", _fmt(d.get("period_s")), "s"),
@@ -229,13 +239,14 @@ def identify_dft_cmd(app: AppContext, ts, protocol, amplitude, period, m):
 @click.option("--duration", type=click.FloatRange(min=0, min_open=True, max=3600), help="Test duration (s).")
 @_ts_option
 @_protocol_option
+@_view_option
 @click.pass_obj
-def track_cmd(app: AppContext, ref, controller, amplitude, offset, frequency, duration, ts, protocol):
+def track_cmd(app: AppContext, ref, controller, amplitude, offset, frequency, duration, ts, protocol, view):
     """A tracking test (sine, step, ramp, multistep) with the paper's durations by default."""
     refuse_directory(controller, "a controller file or expression")
-    with _ProgressView(app, f"track {ref}") as view:
+    with _ProgressView(app, f"track {ref}") as bar:
         result = run_track(ref, controller, amplitude=amplitude, offset=offset, frequency=frequency, duration=duration,
-                           ts=ts, protocol=protocol, progress=view, **_common(app))
+                           ts=ts, protocol=protocol, progress=bar, **_common(app, view))
     _finish(app, result)
 
 

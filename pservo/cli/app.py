@@ -102,9 +102,9 @@ def cli(ctx, device, rig, runs, seed, realtime, verbose, quiet):
 
 
 def _register() -> None:
-    from pservo.cli import acquire, analysis_tools, controller_tools, device_tools, model_tools
+    from pservo.cli import acquire, analysis_tools, controller_tools, device_tools, model_tools, view_tools
 
-    for module in (acquire, device_tools, model_tools, controller_tools, analysis_tools):
+    for module in (acquire, device_tools, model_tools, controller_tools, analysis_tools, view_tools):
         for command in module.COMMANDS:
             cli.add_command(command)
 

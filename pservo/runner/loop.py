@@ -86,11 +86,16 @@ def run_loop(
     paced: bool = False,
     progress: Callable[[Progress], None] | None = None,
     finish: Callable[[Plan, np.ndarray], dict] | None = None,
+    observer=None,
 ) -> LoopOutcome:
     """Execute ``plan``; always leaves the valve at centre and ``runfile`` closed.
 
     ``finish(plan, data)`` (optional) returns extra root attributes computed
-    from the recorded data (e.g. the warm-up's final error per move)."""
+    from the recorded data (e.g. the warm-up's final error per move).
+    ``observer`` (optional, e.g. pservo.view.publish.Publisher, the live view)
+    gets ``start(plan, path=, limits=, paced=)``, then ``sample(k, t, reference,
+    sample, valve, lateness)`` every tick (it must cost well under a sample time
+    and never wait), then ``end(status, reason, samples, metrics)``."""
     ts = plan.ts
     n = plan.n
     reference = plan.reference
@@ -120,6 +125,8 @@ def run_loop(
     gc_was_enabled = gc.isenabled()
     try:
         controller.reset(measurement=device.read().position, output=0.0)
+        if observer is not None:
+            observer.start(plan, path=runfile.path, limits=monitor.limits, paced=paced)
         if paced:
             gc.collect()
             gc.disable()  # a collection in the loop costs milliseconds
@@ -146,6 +153,8 @@ def run_loop(
                 col[P2] = s.p2
                 col[LATE] = late
                 recorded = k + 1
+                if observer is not None:
+                    observer.sample(k, t, r, s, v, late)
                 sat = u <= controller.u_min or u >= controller.u_max or v != centre + u
                 if sat:
                     saturated += 1
@@ -187,7 +196,13 @@ def run_loop(
     finally:
         if gc_was_enabled:
             gc.enable()
-    return _stop(plan, device, runfile, data, recorded, written, events, status, reason, hurry, saturated, finish)
+    outcome = _stop(plan, device, runfile, data, recorded, written, events, status, reason, hurry, saturated, finish)
+    if observer is not None:
+        try:
+            observer.end(outcome.status, outcome.reason, outcome.samples, outcome.metrics)
+        except Exception:  # the view is no part of the run
+            pass
+    return outcome
 
 
 def _stop(plan, device, runfile, data, k, written, events, status, reason, hurry, saturated, finish) -> LoopOutcome:

@@ -106,10 +106,12 @@ def execute_plan(
     command_line: str = "",
     controller: str | Controller | None = None,
     finish: Callable[[Plan, np.ndarray], dict] | None = None,
+    observer=None,
 ) -> RunResult:
     """Run a test plan (before its approach) and record it; see the module docstring.
 
-    ``controller``: a spec or a Controller; None: the plan's spec."""
+    ``controller``: a spec or a Controller; None: the plan's spec. ``observer``:
+    the loop's (see :func:`pservo.runner.loop.run_loop`), e.g. the live view's publisher."""
     seed = draw_seed() if seed is None else int(seed)
     runs_dir = ensure_runs_dir(runs_dir)
     control = _controller(plan.controller if controller is None else controller, plan.ts)
@@ -155,7 +157,8 @@ def execute_plan(
             )
             monitor = SafetyMonitor(rig.limits, dev.valve.centre_v, full.ts)
             paced = realtime or not dev.virtual_clock
-            outcome = run_loop(full, dev, control, runfile, monitor, stop, paced=paced, progress=progress, finish=finish)
+            outcome = run_loop(full, dev, control, runfile, monitor, stop, paced=paced, progress=progress, finish=finish,
+                               observer=observer)
             stop.done = True
         finally:
             if owned:
@@ -183,6 +186,7 @@ def run_warmup(
     progress: Callable[[Progress], None] | None = None,
     protocol: str | Path | None = None,
     command_line: str = "",
+    observer=None,
 ) -> RunResult:
     """The warm-up: ``moves`` (default the protocol's 40) seeded random moves
     under the P loop. ``summary["final_errors_m"]``: reference - position at
@@ -191,7 +195,7 @@ def run_warmup(
     seed = draw_seed() if seed is None else int(seed)
     plan = warmup_plan(load_protocol(protocol, "warmup"), seed, moves=moves, ts=ts)
     return execute_plan(plan, device=device, rig_path=rig_path, runs_dir=runs_dir, seed=seed, realtime=realtime,
-                        progress=progress, command_line=command_line, finish=_final_errors)
+                        progress=progress, command_line=command_line, finish=_final_errors, observer=observer)
 
 
 def _final_errors(plan: Plan, data: np.ndarray) -> dict:
@@ -214,6 +218,7 @@ def run_identify(
     amplitude: float | None = None,
     period: float | None = None,
     m: int | None = None,
+    observer=None,
 ) -> RunResult:
     """Identification under the P loop: ``kind`` "step" (point-to-point
     steps; the run's ``steps`` attribute lists [t_s, from_m, to_m] and each is
@@ -234,7 +239,7 @@ def run_identify(
         return {key: full.attrs[key]}
 
     result = execute_plan(plan, device=device, rig_path=rig_path, runs_dir=runs_dir, seed=seed, realtime=realtime,
-                          progress=progress, command_line=command_line, finish=finish)
+                          progress=progress, command_line=command_line, finish=finish, observer=observer)
     return result
 
 
@@ -255,6 +260,7 @@ def run_track(
     progress: Callable[[Progress], None] | None = None,
     protocol: str | Path | None = None,
     command_line: str = "",
+    observer=None,
 ) -> RunResult:
     """A tracking test: ``ref`` sine, step, ramp or multistep with
     ``controller`` (pid, fopid, a file, an expression, or a Controller; default
@@ -265,4 +271,4 @@ def run_track(
                       frequency=frequency, duration=duration, ts=ts)
     return execute_plan(plan, device=device, rig_path=rig_path, runs_dir=runs_dir, seed=seed, realtime=realtime,
                         progress=progress, command_line=command_line,
-                        controller=None if spec is not None or controller is None else controller)
+                        controller=None if spec is not None or controller is None else controller, observer=observer)
