@@ -11,6 +11,7 @@ p99 <= 100 us and no overrun on this 2-core machine.
     .venv/bin/python bench/loop_timing.py --device sim    # sim paced (--realtime), no CAN
     .venv/bin/python bench/loop_timing.py --fifo          # both processes SCHED_FIFO (needs root/CAP_SYS_NICE)
     .venv/bin/python bench/loop_timing.py --pin --mlock   # also: loop and emulator on two cores, mlockall
+    .venv/bin/python bench/loop_timing.py --view          # without / with the live view's page open (issue 16)
 
 --pin and --mlock are there to repeat the measurement; on this 2-core VM
 neither helped (pinned, 2 x 20 s FIFO: p99 63 / 57 us, 97 / 61 overruns
@@ -86,7 +87,14 @@ def main() -> None:
     ap.add_argument("--pin", action="store_true",
                     help="pin the loop and the emulator to two different cores (2+ cores); measured here it did not help")
     ap.add_argument("--mlock", action="store_true", help="mlockall(MCL_CURRENT | MCL_FUTURE) the loop's process")
+    ap.add_argument("--view", action="store_true",
+                    help="columns without / with the live view (pservo view + a headless Chromium page open)")
+    ap.add_argument("--repeat", type=int, default=2, help="with --view: runs of each kind, interleaved (default 2)")
     args = ap.parse_args()
+    if args.view:
+        from view_timing import view_columns  # bench/view_timing.py
+
+        return view_columns(args)
 
     emulator, emu_fifo = None, False
     loop_fifo = args.fifo and _fifo(0, 60)

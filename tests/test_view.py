@@ -129,10 +129,10 @@ def test_publisher_sends_every_step_th_sample_exactly_and_counts_every_overrun()
     kinds = [m[0] for m in msgs]
     assert kinds[0] == "hello" and kinds[-1] == "end"
     hello = msgs[0][1]
-    assert hello["n"] == n and hello["ts"] == ts and hello["step"] == 4  # 250 points a second at 1 kHz
+    assert hello["n"] == n and hello["ts"] == ts and hello["step"] == 10  # 100 points a second at 1 kHz
     points = [p for kind, body in msgs if kind == "data" for p in body[1]]
     ks = [round(p[0] / ts) for p in points]
-    assert ks == list(range(0, n, 4))
+    assert ks == list(range(0, n, 10))
     for p, k in zip(points, ks):  # the very samples, bit for bit
         assert p[2] == pos[k] and p[3] == 5.0 + 1e-4 * k and p[4] == 2e5 + k and p[5] == 3e5 - k
         assert (math.isnan(p[6]) and math.isnan(late[k])) or p[6] == late[k]
@@ -260,3 +260,39 @@ def test_vendored_plotting_library_is_there_with_its_licence():
     assert js.startswith("/*! https://github.com/leeoniya/uPlot (v1.6.32) */")
     assert "MIT License" in (static / "uPlot.LICENSE").read_text()
     assert "http" not in (static / "index.html").read_text().replace("http-equiv", "")  # nothing fetched from outside
+
+
+def test_view_option_starts_a_server_then_the_next_run_attaches_to_it(tmp_path):
+    runs = tmp_path / "runs"
+    cmd = [*PSERVO, "--runs", str(runs), "--seed", "3", "track", "--ref", "step", "--controller", "pid",
+           "--duration", "0.3", "--view"]
+    first = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    info = publish.find_server(runs)
+    try:
+        assert first.returncode == 0, first.stderr
+        assert info is not None, "no pservo view left serving the folder"
+        assert f"live view: started pservo view (process {info.pid}): {info.url}" in first.stderr
+        second = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+        assert second.returncode == 0, second.stderr
+        assert f"live view: attached to pservo view (process {info.pid})" in second.stderr
+        path = Path(second.stdout.strip())
+
+        def status():
+            req = urllib.request.urlopen(f"http://127.0.0.1:{info.http_port}/api/status?token={info.token}", timeout=60)
+            return json.loads(req.read())
+
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:  # the end datagram of the second run
+            cur = status()["current"]
+            if cur and cur["file"] == path.name and cur["end"]:
+                break
+            time.sleep(0.1)
+        assert cur["file"] == path.name and cur["end"]["status"] == "complete"
+        assert cur["end"]["samples"] == open_run(path).signals["t"].size
+    finally:
+        if info is not None:
+            os.kill(info.pid, 15)  # the server this test started (through --view)
+    deadline = time.monotonic() + 60
+    while publish.discovery_path(runs).exists() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not publish.discovery_path(runs).exists()  # it cleans up after itself

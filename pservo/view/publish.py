@@ -40,9 +40,9 @@ from pathlib import Path
 #: the file in the runs folder that says where ``pservo view`` listens
 DISCOVERY_NAME = ".pservo-view.json"
 #: points per second of run time sent to the page (decimation by picking samples)
-POINTS_PER_S = 250.0
-#: a datagram at least this often (s of wall time) while points wait: ~30 page updates a second
-SEND_EVERY_S = 1 / 30
+POINTS_PER_S = 100.0
+#: a datagram at least this often (s of wall time) while points wait: 25 page updates a second
+SEND_EVERY_S = 1 / 25
 #: the hello (what the run is) is repeated this often (s of wall time), for pages that join late
 HELLO_EVERY_S = 0.5
 #: at most this many points in one datagram (8 float64 each: 4 kB)

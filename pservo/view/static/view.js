@@ -37,8 +37,9 @@
     const el = document.createElement("div");
     $("charts").appendChild(el);
     const opts = {
-      title: spec.title, width: width(), height: 230, pxAlign: false,
+      title: spec.title, width: width(), height: 200, pxAlign: false,
       cursor: { drag: { x: true, y: false } },
+      legend: { live: false },  // no DOM work per redraw: the page redraws 25 times a second
       scales: { x: { time: false } },
       axes: [{ label: "t (s)" }, { size: 60 }],
       series: [{ label: "t (s)" }].concat(spec.series.map(([label, stroke, dash]) => ({ label, stroke, width: 1.3, dash, spanGaps: false }))),
@@ -46,7 +47,7 @@
     charts.push(new uPlot(opts, [[]].concat(spec.series.map(() => [])), el));
   });
   view.charts = charts;
-  window.addEventListener("resize", () => charts.forEach((c) => c.setSize({ width: width(), height: 230 })));
+  window.addEventListener("resize", () => charts.forEach((c) => c.setSize({ width: width(), height: 200 })));
 
   function lowerBound(a, x) { let lo = 0, hi = a.length; while (lo < hi) { const m = (lo + hi) >> 1; if (a[m] < x) lo = m + 1; else hi = m; } return lo; }
   function slice(r, i0) { const out = {}; FIELDS.forEach((f) => { out[f] = r[f].slice(i0); }); return out; }
@@ -173,7 +174,7 @@
     document.querySelectorAll(".tab").forEach((x) => x.classList.toggle("active", x === b));
     document.querySelectorAll(".panel").forEach((p) => p.classList.toggle("hidden", p.id !== b.dataset.tab));
     if (b.dataset.tab === "runs") refreshRuns();
-    else charts.forEach((c) => c.setSize({ width: width(), height: 230 }));
+    else charts.forEach((c) => c.setSize({ width: width(), height: 200 }));
   }));
 
   // ---- the runs folder ----------------------------------------------------------

@@ -1,0 +1,178 @@
+"""The live view's cost to the loop (issue 16): without / with a page open.
+
+Runs of a 1 kHz sine, interleaved, each kind ``--repeat`` times:
+
+- paced (the runner's deadline clock, sim ``--realtime`` or the CAN emulator):
+  the lateness median, p99 and max and the overruns, pooled over the runs;
+- unpaced (sim on its virtual clock, as fast as it goes): the cost of a
+  sample, wall time / samples.
+
+"with view": ``pservo view`` serves the runs folder in another process, a
+headless Chromium (Debian's, through playwright) shows the live page, and
+the runner publishes to it (pservo.view.publish.Publisher). "without": no
+observer and no browser (the idle server stays up; it waits on its sockets).
+Goal: p99 and cost per sample with the view within 5 % of those without.
+
+    .venv/bin/python bench/view_timing.py                      # sim, 10 s runs, 2 of each
+    .venv/bin/python bench/loop_timing.py --view --duration 20 --device can
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from pservo.runner import run_track  # noqa: E402
+from pservo.store.runfile import open_run  # noqa: E402
+from pservo.view import publish  # noqa: E402
+from pservo.view.browser import browser_context  # noqa: E402
+
+CAN_RIG = ROOT / "calibrations" / "laski" / "rig-can-dbc.toml"
+
+
+def _server(runs: Path) -> tuple[subprocess.Popen, publish.ServerInfo]:
+    proc = subprocess.Popen([sys.executable, "-m", "pservo", "--runs", str(runs), "-q", "view", "--port", "0"],
+                            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        info = publish.find_server(runs)
+        if info is not None and info.pid == proc.pid:
+            return proc, info
+        if proc.poll() is not None:
+            raise SystemExit("pservo view did not start")
+        time.sleep(0.05)
+    proc.kill()
+    raise SystemExit("pservo view did not start listening within 120 s")
+
+
+def _paced(args, runs: Path, observer) -> tuple[np.ndarray, float]:
+    emulator = None
+    if args.device == "can":
+        from pservo.devices.can.emulator import EmulatorProcess
+
+        emulator = EmulatorProcess(CAN_RIG, seed=1, args=("--duration", f"{args.duration + 60:g}")).start()
+        time.sleep(0.5)
+    try:
+        t0 = time.perf_counter()
+        result = run_track("sine", "4", amplitude=0.1, offset=0.3, frequency=0.5, duration=args.duration, ts=args.ts,
+                           device=args.device, rig_path=CAN_RIG if args.device == "can" else None, runs_dir=runs,
+                           seed=1, realtime=True, observer=observer)
+        wall = time.perf_counter() - t0
+    finally:
+        if emulator is not None:
+            emulator.stop()
+    late = open_run(result.path).signals["lateness"]
+    return late[np.isfinite(late)], wall
+
+
+def _cost(args, runs: Path, observer) -> float:
+    """CPU time of this process per sample (s) of an unpaced sim run: the loop's own work, the
+    publishing included, but not the time other processes (the server, the browser) take the core."""
+    t0 = time.process_time()
+    result = run_track("sine", "4", amplitude=0.1, offset=0.3, frequency=0.5, duration=args.duration, ts=args.ts,
+                       device="sim", runs_dir=runs, seed=1, realtime=False, observer=observer)
+    return (time.process_time() - t0) / result.summary["samples"]
+
+
+def _fifo() -> bool:
+    """SCHED_FIFO for the loop's process, not for what it starts (the browser, the emulator)."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0), os.sched_param(60))
+        return True
+    except (PermissionError, OSError, AttributeError):
+        return False
+
+
+def view_columns(args) -> None:
+    fifo = getattr(args, "fifo", False) and _fifo()
+    loads = []
+    with tempfile.TemporaryDirectory() as tmp:
+        runs = Path(tmp) / "runs"
+        runs.mkdir()
+        proc, info = _server(runs)
+        lat = {"without": [], "with": []}
+        cost = {"without": [], "with": []}
+        updates = []
+        try:
+            for _ in range(args.repeat):
+                for mode in ("without", "with"):
+                    if mode == "without":
+                        late, _ = _paced(args, runs, None)
+                        lat[mode].append(late)
+                        cost[mode].append(_cost(args, runs, None))
+                    else:
+                        with browser_context() as context:
+                            page = context.new_page()
+                            page.goto(info.url)
+                            page.wait_for_function("window.pservoView !== undefined", timeout=120_000)
+                            pub = publish.Publisher(info.udp_port, info.token)
+                            e0, u0 = page.evaluate("[window.pservoView.events, window.pservoView.updates]")
+                            late, wall = _paced(args, runs, pub)
+                            e1, u1 = page.evaluate("[window.pservoView.events, window.pservoView.updates]")
+                            updates.append(((e1 - e0) / wall, (u1 - u0) / wall))
+                            lat[mode].append(late)
+                            cost[mode].append(_cost(args, runs, pub))
+                            pub.close()
+                    loads.append(os.getloadavg()[0])
+        finally:
+            proc.terminate()
+            proc.wait(timeout=30)
+
+    us = 1e6
+
+    def stats(mode):
+        x = np.concatenate(lat[mode])
+        return {"p50": np.percentile(x, 50) * us, "p99": np.percentile(x, 99) * us, "max": x.max() * us,
+                "overruns": int(np.count_nonzero(x >= args.ts)), "ticks": x.size,
+                "cost": float(np.median(cost[mode])) * us}
+
+    a, b = stats("without"), stats("with")
+    rows = [
+        ("paced device", f"{args.device}" + (" --realtime" if args.device == "sim" else " (emulator, 2nd process)")),
+        ("runs of each kind, duration", f"{args.repeat} x {args.duration:g} s at {args.ts * 1e3:g} ms, interleaved"),
+        ("loop scheduling", "SCHED_FIFO (not inherited)" if fifo else "SCHED_OTHER"),
+        ("paced ticks", f"{a['ticks']}", f"{b['ticks']}", ""),
+        ("lateness median (us)", f"{a['p50']:.1f}", f"{b['p50']:.1f}", f"{b['p50'] / a['p50']:.3f}"),
+        ("lateness p99 (us)", f"{a['p99']:.1f}", f"{b['p99']:.1f}", f"{b['p99'] / a['p99']:.3f}"),
+        ("lateness max (us)", f"{a['max']:.0f}", f"{b['max']:.0f}", ""),
+        ("overruns", f"{a['overruns']}", f"{b['overruns']}", ""),
+        ("CPU per sample, unpaced sim (us, median)", f"{a['cost']:.2f}", f"{b['cost']:.2f}",
+         f"{b['cost'] / a['cost']:.3f}"),
+        ("page: data events / s, redraws / s (paced)", "-",
+         " / ".join(f"{e:.0f}, {u:.0f}" for e, u in updates), ""),
+        ("load average (1 min) after each run", " ".join(f"{x:.2f}" for x in loads) + f" on {os.cpu_count()} cores"),
+    ]
+    width = max(len(r[0]) for r in rows)
+    print(f"{'quantity':<{width}}  {'without view':>14}  {'with page open':>16}  {'with / without':>14}")
+    print(f"{'-' * width}  {'-' * 14}  {'-' * 16}  {'-' * 14}")
+    for r in rows:
+        if len(r) == 2:
+            print(f"{r[0]:<{width}}  {r[1]}")
+        else:
+            print(f"{r[0]:<{width}}  {r[1]:>14}  {r[2]:>16}  {r[3]:>14}")
+    print(json.dumps({"without": a, "with": b}, default=float), file=sys.stderr)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=10.0, help="test duration of each run (s), default 10")
+    ap.add_argument("--ts", type=float, default=1e-3, help="sample time (s), default 1 ms")
+    ap.add_argument("--device", choices=["can", "sim"], default="sim")
+    ap.add_argument("--repeat", type=int, default=2, help="runs of each kind, interleaved (default 2)")
+    ap.add_argument("--fifo", action="store_true", help="SCHED_FIFO for the loop (needs root/CAP_SYS_NICE)")
+    view_columns(ap.parse_args())
+
+
+if __name__ == "__main__":
+    main()
