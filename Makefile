@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: install test demo bench clean browser
+.PHONY: install test test-fast demo bench clean browser
 
 install: $(STAMP)
 
@@ -24,6 +24,10 @@ browser:
 	  DEBIAN_FRONTEND=noninteractive apt-get update -qq && \
 	  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; } || \
 	  echo "make: no chromium and cannot install it (not root): the browser test will fail saying so" >&2
+
+# the edit-test tier: everything but child processes, wall-clock pacing, CAN processes and slow tests
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -m "not slow and not subprocess and not realtime and not can_process"
 
 demo: $(STAMP)
 	$(VENV)/bin/pservo --seed 7 demo   # the seed of the README's numbers
