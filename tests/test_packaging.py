@@ -32,6 +32,8 @@ def test_non_editable_install_finds_shipped_data(tmp_path):
     names = zipfile.ZipFile(wheel).namelist()
     assert "pservo/_data/calibrations/laski/H_fo.toml" in names
     assert any(n.startswith("pservo/_data/protocols/") for n in names)
+    for static in ("index.html", "view.js", "view.css", "uPlot.iife.min.js", "uPlot.min.css", "uPlot.LICENSE"):
+        assert f"pservo/view/static/{static}" in names  # the live view's page, nothing fetched at run time
     target = tmp_path / "site"
     zipfile.ZipFile(wheel).extractall(target)
     probe = (

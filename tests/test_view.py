@@ -171,6 +171,7 @@ def test_live_state_ignores_datagrams_without_the_token():
 
 
 # the server ----------------------------------------------------------------------
+@pytest.mark.subprocess
 def test_server_answers_only_with_the_token_and_a_local_host_name(server):
     assert server.get("/api/runs", token=False)[0] == 403
     status, body = server.get("/", token=False)
@@ -184,6 +185,7 @@ def test_server_answers_only_with_the_token_and_a_local_host_name(server):
     assert server.get("/api/runs/.pservo-view.json/file")[0] == 404
 
 
+@pytest.mark.subprocess
 def test_second_view_on_one_folder_is_refused_in_one_line(server):
     out = subprocess.run([*PSERVO, "--runs", str(server.runs), "view", "--port", "0"], capture_output=True, text=True,
                          timeout=120)
@@ -192,6 +194,7 @@ def test_second_view_on_one_folder_is_refused_in_one_line(server):
     assert len(lines) == 1 and lines[0].startswith("pservo: error: pservo view") and "already serves" in lines[0]
 
 
+@pytest.mark.subprocess
 def test_runs_table_figure_report_and_downloads(server):
     from scipy.io import loadmat
 
@@ -240,6 +243,7 @@ def test_runs_table_figure_report_and_downloads(server):
                                                                     publish.DISCOVERY_NAME])
 
 
+@pytest.mark.subprocess
 def test_help_does_not_import_the_web_stack():
     probe = ("import sys; from pservo.cli.app import cli; "
              "print([m for m in sys.modules if m.split('.')[0] in ('starlette', 'uvicorn', 'anyio', 'playwright')])")
@@ -247,6 +251,7 @@ def test_help_does_not_import_the_web_stack():
     assert out.stdout.strip() == "[]"
 
 
+@pytest.mark.subprocess
 def test_view_option_with_bad_input_fails_before_anything(tmp_path):
     out = subprocess.run([*PSERVO, "--runs", str(tmp_path), "track", "--ref", "nope", "--view"], capture_output=True,
                          text=True, timeout=120)
@@ -262,6 +267,7 @@ def test_vendored_plotting_library_is_there_with_its_licence():
     assert "http" not in (static / "index.html").read_text().replace("http-equiv", "")  # nothing fetched from outside
 
 
+@pytest.mark.subprocess
 def test_view_option_starts_a_server_then_the_next_run_attaches_to_it(tmp_path):
     runs = tmp_path / "runs"
     cmd = [*PSERVO, "--runs", str(runs), "--seed", "3", "track", "--ref", "step", "--controller", "pid",

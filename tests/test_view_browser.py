@@ -21,6 +21,8 @@ from pservo.store.runfile import open_run
 from pservo.view.browser import NoBrowser, browser_context, chromium_path
 from test_view import PSERVO, ViewServer
 
+pytestmark = [pytest.mark.subprocess, pytest.mark.realtime]
+
 #: generous: the machine may be loaded; every wait polls a condition
 DEADLINE_S = 120.0
 
