@@ -244,6 +244,26 @@ def test_runs_table_figure_report_and_downloads(server):
 
 
 @pytest.mark.subprocess
+def test_a_port_in_use_is_bad_input(server):
+    out = subprocess.run([*PSERVO, "--runs", str(server.runs.parent / "other"), "view", "--port",
+                          str(server.info.http_port)], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2
+    assert out.stderr.strip() == (f"pservo: error: cannot listen on 127.0.0.1:{server.info.http_port}: "
+                                  "Address already in use")
+    assert not (server.runs.parent / "other").exists()
+
+
+def test_a_stale_discovery_file_is_not_a_server(tmp_path):
+    probe = socket.socket()
+    probe.bind(("127.0.0.1", 0))
+    port = probe.getsockname()[1]
+    probe.close()
+    # a live pid (this test's) but nobody listening on the port: the file outlived its server
+    publish.write_discovery(tmp_path, publish.ServerInfo(os.getpid(), port, port, publish.new_token()))
+    assert publish.find_server(tmp_path) is None
+
+
+@pytest.mark.subprocess
 def test_help_does_not_import_the_web_stack():
     probe = ("import sys; from pservo.cli.app import cli; "
              "print([m for m in sys.modules if m.split('.')[0] in ('starlette', 'uvicorn', 'anyio', 'playwright')])")

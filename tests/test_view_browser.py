@@ -85,6 +85,10 @@ def test_live_page_plots_the_run_and_its_stop_button_aborts_it_with_the_valve_ce
             page.wait_for_function("document.getElementById('state').textContent === 'aborted'",
                                    timeout=DEADLINE_S * 1e3)
             assert page.evaluate("window.pservoView.stopAnswer.ok") is True
+            page.click("#whole")  # the whole run, from its file now that it has ended
+            page.wait_for_function("window.pservoView.mode === 'whole' && window.pservoView.charts[0].data[0].length > 0",
+                                   timeout=DEADLINE_S * 1e3)
+            whole_t, _, whole_pos = plotted()
             assert not errors, errors
     finally:
         if run is not None and run.poll() is None:
@@ -108,3 +112,7 @@ def test_live_page_plots_the_run_and_its_stop_button_aborts_it_with_the_valve_ce
     np.testing.assert_allclose(rec.signals["reference"][idx] * 1e3, ref_mm, rtol=1e-12, atol=0)
     # and the position moved: it is not a flat line that would match anything
     assert np.ptp(pos_mm) > 1.0
+    # "whole run": every sample of the file (under 40 000 of them)
+    assert len(whole_t) == t.size
+    np.testing.assert_array_equal(np.asarray(whole_t), t)
+    np.testing.assert_allclose(np.asarray(whole_pos), rec.signals["position"] * 1e3, rtol=1e-12, atol=0)

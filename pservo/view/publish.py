@@ -108,6 +108,10 @@ def find_server(runs_dir: Path) -> ServerInfo | None:
         return None
     if len(info.token) != TOKEN_BYTES or not _alive(info.pid):
         return None
+    try:  # a stale file whose pid was reused by another process: nobody listens on the port
+        socket.create_connection(("127.0.0.1", info.http_port), timeout=2.0).close()
+    except OSError:
+        return None
     return info
 
 

@@ -447,8 +447,13 @@ def serve(runs_dir: Path, port: int = 8765, *, idle_exit_s: float | None = None,
 
     from pservo.store.runfile import ensure_runs_dir
 
-    runs_dir = ensure_runs_dir(Path(runs_dir))
-    http, udp = bind(port)
+    http, udp = bind(port)  # first: a port in use leaves no runs folder behind
+    try:
+        runs_dir = ensure_runs_dir(Path(runs_dir))
+    except BaseException:
+        http.close()
+        udp.close()
+        raise
     token = publish.new_token()
     info = publish.ServerInfo(os.getpid(), http.getsockname()[1], udp.getsockname()[1], token)
     holder: dict = {}
