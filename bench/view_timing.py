@@ -10,7 +10,7 @@ Runs of a 1 kHz sine, interleaved, each kind ``--repeat`` times:
 "with view": ``pservo view`` serves the runs folder in another process, a
 headless Chromium (Debian's, through playwright) shows the live page, and
 the runner publishes to it (pservo.view.publish.Publisher). "without": no
-observer and no browser (the idle server stays up; it waits on its sockets).
+observer, the browser's page blank (the idle server stays up; it waits on its sockets).
 Goal: p99 and cost per sample with the view within 5 % of those without.
 
     .venv/bin/python bench/view_timing.py                      # sim, 10 s runs, 2 of each
@@ -39,6 +39,7 @@ from pservo.view import publish  # noqa: E402
 from pservo.view.browser import browser_context  # noqa: E402
 
 CAN_RIG = ROOT / "calibrations" / "laski" / "rig-can-dbc.toml"
+STATUSES: list[str] = []  #: how each paced run ended, in order
 
 
 def _server(runs: Path) -> tuple[subprocess.Popen, publish.ServerInfo]:
@@ -73,6 +74,7 @@ def _paced(args, runs: Path, observer) -> tuple[np.ndarray, float]:
         if emulator is not None:
             emulator.stop()
     late = open_run(result.path).signals["lateness"]
+    STATUSES.append(f"{result.status}" + (f" ({result.reason})" if result.reason else ""))
     return late[np.isfinite(late)], wall
 
 
@@ -105,17 +107,22 @@ def view_columns(args) -> None:
         cost = {"without": [], "with": []}
         updates = []
         try:
-            for _ in range(args.repeat):
-                for mode in ("without", "with"):
-                    if mode == "without":
-                        late, _ = _paced(args, runs, None)
-                        lat[mode].append(late)
-                        cost[mode].append(_cost(args, runs, None))
-                    else:
-                        with browser_context() as context:
-                            page = context.new_page()
+            # One browser for the whole bench, started before the first run (its start-up costs
+            # seconds of CPU): between "with" runs its page is about:blank.
+            with browser_context() as context:
+                page = context.new_page()
+                for _ in range(args.repeat):
+                    for mode in ("without", "with"):
+                        if mode == "without":
+                            page.goto("about:blank")
+                            time.sleep(1.0)
+                            late, _ = _paced(args, runs, None)
+                            lat[mode].append(late)
+                            cost[mode].append(_cost(args, runs, None))
+                        else:
                             page.goto(info.url)
                             page.wait_for_function("window.pservoView !== undefined", timeout=120_000)
+                            time.sleep(1.0)  # the page's first layout and paint
                             pub = publish.Publisher(info.udp_port, info.token)
                             e0, u0 = page.evaluate("[window.pservoView.events, window.pservoView.updates]")
                             late, wall = _paced(args, runs, pub)
@@ -124,7 +131,7 @@ def view_columns(args) -> None:
                             lat[mode].append(late)
                             cost[mode].append(_cost(args, runs, pub))
                             pub.close()
-                    loads.append(os.getloadavg()[0])
+                        loads.append(os.getloadavg()[0])
         finally:
             proc.terminate()
             proc.wait(timeout=30)
@@ -151,6 +158,7 @@ def view_columns(args) -> None:
          f"{b['cost'] / a['cost']:.3f}"),
         ("page: data events / s, redraws / s (paced)", "-",
          " / ".join(f"{e:.0f}, {u:.0f}" for e, u in updates), ""),
+        ("paced runs, in order (without, with, ...)", "; ".join(STATUSES)),
         ("load average (1 min) after each run", " ".join(f"{x:.2f}" for x in loads) + f" on {os.cpu_count()} cores"),
     ]
     width = max(len(r[0]) for r in rows)

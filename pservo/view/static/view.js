@@ -52,7 +52,7 @@
   function lowerBound(a, x) { let lo = 0, hi = a.length; while (lo < hi) { const m = (lo + hi) >> 1; if (a[m] < x) lo = m + 1; else hi = m; } return lo; }
   function slice(r, i0) { const out = {}; FIELDS.forEach((f) => { out[f] = r[f].slice(i0); }); return out; }
 
-  let pending = false;
+  let pending = false, lastStatus = 0;
   function redraw() {
     if (pending) return;
     pending = true;
@@ -67,7 +67,8 @@
       }
       charts.forEach((c, i) => c.setData([r.t].concat(specs[i].data(r))));
       view.updates += 1;
-      status();
+      const now = performance.now();
+      if (now - lastStatus > 200 || view.end) { lastStatus = now; status(); }  // text 5 times a second: layout costs
     });
   }
 
@@ -77,38 +78,41 @@
     for (const [name, a, b] of ph) if (a <= k && k < b) return name;
     return ph.length ? ph[ph.length - 1][0] : "";
   }
+  function put(id, text, cls) {
+    const el = $(id);
+    if (el.textContent !== text) el.textContent = text;
+    if (cls !== undefined && el.className !== cls) el.className = cls;
+  }
   function setState(text, cls) { const s = $("state"); s.textContent = text; s.className = "badge " + cls; }
   function status() {
     const h = view.hello;
     if (!h) return;
-    $("file").textContent = h.file + "  (" + h.kind + (h.ref ? " " + h.ref : "") + ", " + h.controller + ")";
+    put("file", h.file + "  (" + h.kind + (h.ref ? " " + h.ref : "") + ", " + h.controller + ")");
     const t = view.k * h.ts;
-    $("phase").textContent = "phase " + phaseAt(Math.max(0, view.k - 1));
-    $("clock").textContent = "t " + fmt(t, 1) + " / " + fmt(h.duration_s, 1) + " s, left " + fmt(Math.max(0, h.duration_s - t), 1) + " s";
+    put("phase", "phase " + phaseAt(Math.max(0, view.k - 1)));
+    put("clock", "t " + fmt(t, 1) + " / " + fmt(h.duration_s, 1) + " s, left " + fmt(Math.max(0, h.duration_s - t), 1) + " s");
     const r = view.raw, n = r.t.length;
     const lim = h.limits || {};
     if (n) {
       const x = r.position[n - 1], ref = r.reference[n - 1], age = r.age[n - 1];
       if (x !== null && lim.position_min_m !== undefined) {
         const margin = Math.min(x - lim.position_min_m, lim.position_max_m - x);
-        $("s-limits").textContent = fmt(x * 1e3, 2) + " mm in " + fmt(lim.position_min_m * 1e3, 0) + ".." + fmt(lim.position_max_m * 1e3, 0) + " (margin " + fmt(margin * 1e3, 1) + " mm)";
-        $("s-limits").className = "mono" + (margin < 0.01 ? " warn" : "");
+        put("s-limits", fmt(x * 1e3, 2) + " mm in " + fmt(lim.position_min_m * 1e3, 0) + ".." + fmt(lim.position_max_m * 1e3, 0) + " (margin " + fmt(margin * 1e3, 1) + " mm)",
+            "mono" + (margin < 0.01 ? " warn" : ""));
       }
       if (x !== null && ref !== null && lim.max_error_m) {
         const e = Math.abs(ref - x);
-        $("s-error").textContent = fmt(e * 1e3, 2) + " / " + fmt(lim.max_error_m * 1e3, 0) + " mm";
-        $("s-error").className = "mono" + (e > 0.5 * lim.max_error_m ? " warn" : "");
+        put("s-error", fmt(e * 1e3, 2) + " / " + fmt(lim.max_error_m * 1e3, 0) + " mm", "mono" + (e > 0.5 * lim.max_error_m ? " warn" : ""));
       }
       if (age !== null && lim.watchdog_s) {
-        $("s-age").textContent = fmt(age * 1e3, 1) + " / " + fmt(lim.watchdog_s * 1e3, 0) + " ms";
-        $("s-age").className = "mono" + (age > 0.5 * lim.watchdog_s ? " warn" : "");
+        put("s-age", fmt(age * 1e3, 1) + " / " + fmt(lim.watchdog_s * 1e3, 0) + " ms", "mono" + (age > 0.5 * lim.watchdog_s ? " warn" : ""));
       }
     }
-    $("timing").style.display = h.paced ? "" : "none";
+    const shown = h.paced ? "" : "none";
+    if ($("timing").style.display !== shown) $("timing").style.display = shown;
     if (h.paced) {
-      $("t-late").textContent = fmt(view.lateBatch === null ? null : view.lateBatch * 1e6, 0) + " / " + fmt(view.lateMax === null ? null : view.lateMax * 1e6, 0) + " us";
-      $("t-over").textContent = String(view.overruns);
-      $("t-over").className = "mono" + (view.overruns ? " warn" : "");
+      put("t-late", fmt(view.lateBatch === null ? null : view.lateBatch * 1e6, 0) + " / " + fmt(view.lateMax === null ? null : view.lateMax * 1e6, 0) + " us");
+      put("t-over", String(view.overruns), "mono" + (view.overruns ? " warn" : ""));
     }
   }
 
