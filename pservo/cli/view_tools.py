@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import tempfile
 import time
 
 import click
@@ -72,19 +73,21 @@ def _spawn(app: AppContext):
 
     command = [sys.executable, "-m", "pservo", "--runs", str(app.runs), "-q", "view", "--port", "0",
                "--idle-exit", f"{SPAWNED_IDLE_EXIT_S:g}"]
-    # its own session: the terminal's Ctrl-C stops the run, not the page showing it
-    proc = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            start_new_session=True)
-    deadline = time.monotonic() + SPAWN_TIMEOUT_S
-    while time.monotonic() < deadline:
-        info = find_server(app.runs)
-        if info is not None and info.pid == proc.pid:
-            proc.stderr.close()
-            return info
-        if proc.poll() is not None:
-            err = proc.stderr.read().decode(errors="replace").strip().splitlines()
-            raise RunFailed(f"could not start pservo view for --view: {err[-1] if err else f'exit {proc.returncode}'}")
-        time.sleep(0.05)
+    # its own session: the terminal's Ctrl-C stops the run, not the page showing it; its stderr an
+    # unnamed temporary file (a pipe would break once this process ends), read if it fails to start
+    with tempfile.TemporaryFile() as log:
+        proc = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=log,
+                                start_new_session=True)
+        deadline = time.monotonic() + SPAWN_TIMEOUT_S
+        while time.monotonic() < deadline:
+            info = find_server(app.runs)
+            if info is not None and info.pid == proc.pid:
+                return info
+            if proc.poll() is not None:
+                log.seek(0)
+                err = log.read().decode(errors="replace").strip().splitlines()
+                raise RunFailed(f"could not start pservo view for --view: {err[-1] if err else f'exit {proc.returncode}'}")
+            time.sleep(0.05)
     proc.kill()
     raise RunFailed(f"pservo view for --view did not start listening within {SPAWN_TIMEOUT_S:g} s")
 
