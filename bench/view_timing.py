@@ -7,10 +7,12 @@ Runs of a 1 kHz sine, interleaved, each kind ``--repeat`` times:
 - unpaced (sim on its virtual clock, as fast as it goes): the cost of a
   sample, wall time / samples.
 
-"with view": ``pservo view`` serves the runs folder in another process, a
+"page open": ``pservo view`` serves the runs folder in another process, a
 headless Chromium (Debian's, through playwright) shows the live page, and
-the runner publishes to it (pservo.view.publish.Publisher). "without": no
-observer, the browser's page blank (the idle server stays up; it waits on its sockets).
+the runner publishes to it (pservo.view.publish.Publisher). "publishing
+only": the runner publishes, the browser's page is blank (the loop's own
+cost). "without": no observer, the page blank. The idle server stays up (it
+waits on its sockets), and so does the browser (its start-up costs seconds).
 Goal: p99 and cost per sample with the view within 5 % of those without.
 
     .venv/bin/python bench/view_timing.py                      # sim, 10 s runs, 2 of each
@@ -96,6 +98,35 @@ def _fifo() -> bool:
         return False
 
 
+def _renice_browser(nice: int, server_pid: int) -> int:
+    """Every thread of this process's descendants (playwright's driver, Chromium) but the server's
+    to ``nice``; returns how many. Linux: nice is per thread (/proc/PID/task/TID)."""
+    children: dict[int, list[int]] = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                ppid = int(open(f"/proc/{entry}/stat").read().rsplit(")", 1)[1].split()[1])
+            except (OSError, ValueError, IndexError):
+                continue
+            children.setdefault(ppid, []).append(int(entry))
+    todo, done = list(children.get(os.getpid(), [])), 0
+    while todo:
+        pid = todo.pop()
+        if pid == server_pid:
+            continue
+        todo += children.get(pid, [])
+        try:
+            for tid in os.listdir(f"/proc/{pid}/task"):
+                os.setpriority(os.PRIO_PROCESS, int(tid), nice)
+                done += 1
+        except OSError:
+            pass
+    return done
+
+
+MODES = ("without", "publish", "with")  #: no view; publishing, the page blank; the page open
+
+
 def view_columns(args) -> None:
     fifo = getattr(args, "fifo", False) and _fifo()
     loads = []
@@ -103,33 +134,34 @@ def view_columns(args) -> None:
         runs = Path(tmp) / "runs"
         runs.mkdir()
         proc, info = _server(runs)
-        lat = {"without": [], "with": []}
-        cost = {"without": [], "with": []}
+        lat = {m: [] for m in MODES}
+        cost = {m: [] for m in MODES}
         updates = []
         try:
             # One browser for the whole bench, started before the first run (its start-up costs
-            # seconds of CPU): between "with" runs its page is about:blank.
+            # seconds of CPU); but for "with" runs its page is about:blank.
             with browser_context() as context:
                 page = context.new_page()
                 for _ in range(args.repeat):
-                    for mode in ("without", "with"):
-                        if mode == "without":
-                            page.goto("about:blank")
-                            time.sleep(1.0)
-                            late, _ = _paced(args, runs, None)
-                            lat[mode].append(late)
-                            cost[mode].append(_cost(args, runs, None))
-                        else:
+                    for mode in MODES:
+                        if mode == "with":
                             page.goto(info.url)
                             page.wait_for_function("window.pservoView !== undefined", timeout=120_000)
-                            time.sleep(1.0)  # the page's first layout and paint
-                            pub = publish.Publisher(info.udp_port, info.token)
+                            if getattr(args, "nice_browser", None) is not None:  # after goto: a new renderer
+                                _renice_browser(args.nice_browser, proc.pid)
+                        else:
+                            page.goto("about:blank")
+                        time.sleep(1.0)  # the page's first layout and paint
+                        pub = publish.Publisher(info.udp_port, info.token) if mode != "without" else None
+                        if mode == "with":
                             e0, u0 = page.evaluate("[window.pservoView.events, window.pservoView.updates]")
-                            late, wall = _paced(args, runs, pub)
+                        late, wall = _paced(args, runs, pub)
+                        if mode == "with":
                             e1, u1 = page.evaluate("[window.pservoView.events, window.pservoView.updates]")
                             updates.append(((e1 - e0) / wall, (u1 - u0) / wall))
-                            lat[mode].append(late)
-                            cost[mode].append(_cost(args, runs, pub))
+                        lat[mode].append(late)
+                        cost[mode].append(_cost(args, runs, pub))
+                        if pub is not None:
                             pub.close()
                         loads.append(os.getloadavg()[0])
         finally:
@@ -144,32 +176,38 @@ def view_columns(args) -> None:
                 "overruns": int(np.count_nonzero(x >= args.ts)), "ticks": x.size,
                 "cost": float(np.median(cost[mode])) * us}
 
-    a, b = stats("without"), stats("with")
+    st = {m: stats(m) for m in MODES}
+    a, b = st["without"], st["with"]
+
+    def row(label, key, fmt, ratio=True):
+        cells = [format(st[m][key], fmt) for m in MODES]
+        return (label, *cells, f"{b[key] / a[key]:.3f}" if ratio and a[key] else "")
+
     rows = [
         ("paced device", f"{args.device}" + (" --realtime" if args.device == "sim" else " (emulator, 2nd process)")),
         ("runs of each kind, duration", f"{args.repeat} x {args.duration:g} s at {args.ts * 1e3:g} ms, interleaved"),
-        ("loop scheduling", "SCHED_FIFO (not inherited)" if fifo else "SCHED_OTHER"),
-        ("paced ticks", f"{a['ticks']}", f"{b['ticks']}", ""),
-        ("lateness median (us)", f"{a['p50']:.1f}", f"{b['p50']:.1f}", f"{b['p50'] / a['p50']:.3f}"),
-        ("lateness p99 (us)", f"{a['p99']:.1f}", f"{b['p99']:.1f}", f"{b['p99'] / a['p99']:.3f}"),
-        ("lateness max (us)", f"{a['max']:.0f}", f"{b['max']:.0f}", ""),
-        ("overruns", f"{a['overruns']}", f"{b['overruns']}", ""),
-        ("CPU per sample, unpaced sim (us, median)", f"{a['cost']:.2f}", f"{b['cost']:.2f}",
-         f"{b['cost'] / a['cost']:.3f}"),
-        ("page: data events / s, redraws / s (paced)", "-",
-         " / ".join(f"{e:.0f}, {u:.0f}" for e, u in updates), ""),
-        ("paced runs, in order (without, with, ...)", "; ".join(STATUSES)),
+        ("loop scheduling", ("SCHED_FIFO (not inherited)" if fifo else "SCHED_OTHER")
+         + (f"; browser at nice {args.nice_browser}" if getattr(args, "nice_browser", None) is not None else "")),
+        row("paced ticks", "ticks", "d", ratio=False),
+        row("lateness median (us)", "p50", ".1f"),
+        row("lateness p99 (us)", "p99", ".1f"),
+        row("lateness max (us)", "max", ".0f", ratio=False),
+        row("overruns", "overruns", "d", ratio=False),
+        row("CPU per sample, unpaced sim (us, median)", "cost", ".2f"),
+        ("page: data events / s, redraws / s (paced)", " / ".join(f"{e:.0f}, {u:.0f}" for e, u in updates)),
+        ("paced runs, in order (" + ", ".join(MODES) + ", ...)", "; ".join(STATUSES)),
         ("load average (1 min) after each run", " ".join(f"{x:.2f}" for x in loads) + f" on {os.cpu_count()} cores"),
     ]
     width = max(len(r[0]) for r in rows)
-    print(f"{'quantity':<{width}}  {'without view':>14}  {'with page open':>16}  {'with / without':>14}")
-    print(f"{'-' * width}  {'-' * 14}  {'-' * 16}  {'-' * 14}")
+    heads = ("without view", "publishing only", "page open", "page / without")
+    print(f"{'quantity':<{width}}  " + "  ".join(f"{h:>15}" for h in heads))
+    print(f"{'-' * width}  " + "  ".join("-" * 15 for _ in heads))
     for r in rows:
         if len(r) == 2:
             print(f"{r[0]:<{width}}  {r[1]}")
         else:
-            print(f"{r[0]:<{width}}  {r[1]:>14}  {r[2]:>16}  {r[3]:>14}")
-    print(json.dumps({"without": a, "with": b}, default=float), file=sys.stderr)
+            print(f"{r[0]:<{width}}  " + "  ".join(f"{c:>15}" for c in r[1:]))
+    print(json.dumps(st, default=float), file=sys.stderr)
 
 
 def main() -> None:
@@ -179,6 +217,7 @@ def main() -> None:
     ap.add_argument("--device", choices=["can", "sim"], default="sim")
     ap.add_argument("--repeat", type=int, default=2, help="runs of each kind, interleaved (default 2)")
     ap.add_argument("--fifo", action="store_true", help="SCHED_FIFO for the loop (needs root/CAP_SYS_NICE)")
+    ap.add_argument("--nice-browser", type=int, metavar="N", help="run the browser's threads at nice N (e.g. 19)")
     view_columns(ap.parse_args())
 
 
