@@ -322,3 +322,32 @@ def test_view_option_starts_a_server_then_the_next_run_attaches_to_it(tmp_path):
     while publish.discovery_path(runs).exists() and time.monotonic() < deadline:
         time.sleep(0.1)
     assert not publish.discovery_path(runs).exists()  # it cleans up after itself
+
+
+def test_the_loop_calls_its_observer_once_per_sample_with_the_recorded_values(tmp_path):
+    from pservo.runner import run_track
+
+    class Recorder:
+        def __init__(self):
+            self.calls, self.started, self.ended = [], None, None
+
+        def start(self, plan, *, path, limits, paced):
+            self.started = (plan.n, Path(path), limits, paced)
+
+        def sample(self, k, t, reference, s, valve, late):
+            self.calls.append((k, t, reference, s.position, valve, s.p1, s.p2, late))
+
+        def end(self, status, reason, samples, metrics):
+            self.ended = (status, samples, metrics)
+
+    rec_obs = Recorder()
+    result = run_track("step", "pid", duration=0.3, device="sim", runs_dir=tmp_path, seed=4, observer=rec_obs)
+    rec = open_run(result.path)
+    n = rec.signals["t"].size
+    assert rec_obs.started[0] == n - 1 and rec_obs.started[1] == result.path and rec_obs.started[3] is False
+    assert rec_obs.ended == ("complete", n, result.metrics)
+    calls = np.array(rec_obs.calls)
+    assert calls.shape == (n - 1, 8)  # every sample but the final centring one, which the loop records after
+    np.testing.assert_array_equal(calls[:, 0], np.arange(n - 1))
+    for col, name in zip(range(1, 8), ("t", "reference", "position", "valve", "p1", "p2", "lateness")):
+        np.testing.assert_array_equal(calls[:, col], rec.signals[name][:-1])
