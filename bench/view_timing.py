@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import subprocess
 import sys
@@ -65,7 +66,12 @@ def _paced(args, runs: Path, observer) -> tuple[np.ndarray, float]:
         from pservo.devices.can.emulator import EmulatorProcess
 
         emulator = EmulatorProcess(CAN_RIG, seed=1, args=("--duration", f"{args.duration + 60:g}")).start()
-        time.sleep(0.5)
+        if getattr(args, "fifo", False):  # as loop_timing.py --fifo: the emulator FIFO too, below the loop
+            try:
+                os.sched_setscheduler(emulator.process.pid, os.SCHED_FIFO, os.sched_param(50))
+            except (PermissionError, OSError, AttributeError):
+                pass
+        time.sleep(2.0)  # its first frames, on a loaded machine
     try:
         t0 = time.perf_counter()
         result = run_track("sine", "4", amplitude=0.1, offset=0.3, frequency=0.5, duration=args.duration, ts=args.ts,
@@ -172,6 +178,9 @@ def view_columns(args) -> None:
 
     def stats(mode):
         x = np.concatenate(lat[mode])
+        if x.size == 0:  # every run of this kind failed before its second tick (see the statuses)
+            return {"p50": math.nan, "p99": math.nan, "max": math.nan, "overruns": 0, "ticks": 0,
+                    "cost": float(np.median(cost[mode])) * us}
         return {"p50": np.percentile(x, 50) * us, "p99": np.percentile(x, 99) * us, "max": x.max() * us,
                 "overruns": int(np.count_nonzero(x >= args.ts)), "ticks": x.size,
                 "cost": float(np.median(cost[mode])) * us}
