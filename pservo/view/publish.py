@@ -164,7 +164,11 @@ class Publisher:
         if limits is not None:
             info["limits"] = {k: getattr(limits, k) for k in
                               ("position_min_m", "position_max_m", "max_error_m", "watchdog_s") if hasattr(limits, k)}
-        self._hello = HELLO + self._token + json.dumps(info, allow_nan=False, default=str).encode()
+        try:
+            self._hello = HELLO + self._token + json.dumps(info, allow_nan=False, default=str).encode()
+        except ValueError:  # a non-finite number in the description: no view for this run, the run goes on
+            self._hello = b""
+            return
         self._send(self._hello)
         self._last_hello = self._last_send = time.monotonic()
 

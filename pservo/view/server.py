@@ -146,7 +146,10 @@ class _Udp(asyncio.DatagramProtocol):
 
     def datagram_received(self, data, addr) -> None:
         if addr[0] in ("127.0.0.1", "::1"):
-            self.state.receive(data)
+            try:
+                self.state.receive(data)
+            except (ValueError, TypeError, KeyError):  # a datagram with the token but odd contents: dropped
+                pass
 
 
 class RunsFolder:
