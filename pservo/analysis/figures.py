@@ -41,6 +41,13 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
+def _fixed_layout(fig, height_in: float) -> None:
+    """Margins for the report's 8-inch-wide time-series figures, fixed: tight_layout
+    would draw the whole figure once more to measure it (about half of each
+    figure's time, issue 12). Room for 6-character tick labels and one label line."""
+    fig.subplots_adjust(left=0.1, right=0.98, top=1.0 - 0.35 / height_in, bottom=0.55 / height_in, hspace=0.12)
+
+
 def _position_panel(ax, t, r, y) -> None:
     ax.plot(t, r, "k--", lw=1, label="reference")
     ax.plot(t, y, lw=1.2, label="position")
@@ -70,7 +77,7 @@ def track_figure(record, path) -> Path:
     ax[0].set_title(title, fontsize=9)
     for a in ax:
         a.grid(True, alpha=0.3)
-    fig.tight_layout()
+    _fixed_layout(fig, 7)
     return _save(fig, path)
 
 
@@ -91,7 +98,7 @@ def warmup_figure(record, path) -> Path:
         a.grid(True, alpha=0.3)
     title = f"warm-up: {Path(record.path).name} ({record.status_text}), {len(moves)} move(s)"
     ax[0].set_title(title, fontsize=9)
-    fig.tight_layout()
+    _fixed_layout(fig, 5.5)
     return _save(fig, path)
 
 
@@ -162,7 +169,7 @@ def report_figures(paths, out_dir, fits: dict | None = None) -> list[Path]:
     ``fits``: run path -> fit results already made (pservo.analysis.fit.fit_run),
     used instead of fitting again. Identification runs that cannot be fitted
     (interrupted, too short) are skipped."""
-    from pservo.analysis.fit import fit_run, fo_response, int_response
+    # pservo.analysis.fit (scipy.signal, scipy.optimize) only for identification runs (start-up, issue 12)
     from pservo.errors import PservoError
     from pservo.store.runfile import open_run
 
@@ -180,6 +187,8 @@ def report_figures(paths, out_dir, fits: dict | None = None) -> list[Path]:
         elif record.kind == "warmup" and len(record.signals.get("t", ())) > 1:
             written.append(warmup_figure(record, out_dir / f"{stem}-moves.png"))
         elif record.kind == "identify-step":
+            from pservo.analysis.fit import fit_run
+
             done = {f.method: f for f in (fits or {}).get(Path(p), [])}
             try:
                 res = done.get("tf3") or fit_run(record, "tf3")
@@ -189,15 +198,15 @@ def report_figures(paths, out_dir, fits: dict | None = None) -> list[Path]:
             written.append(step_fit_figure(e["t"], e["reference"], e["position"], e["yhat"], res.fit_percent,
                                            res.expression, out_dir / f"{stem}-step-fit.png"))
         elif record.kind == "identify-dft":
+            from pservo.analysis.fit import fit_run
+            from pservo.analysis.modelplots import dft_bode_figure
+
             done = {f.method: f for f in (fits or {}).get(Path(p), [])}
-            try:
-                fi = done.get("int") or fit_run(record, "int")
-                fo = done.get("fo") or fit_run(record, "fo")
+            try:  # a delay where the phase asks for one (fit.fit_run)
+                fi = done.get("int") or fit_run(record, "int", delay="auto")
+                fo = done.get("fo") or fit_run(record, "fo", delay="auto")
             except PservoError:
                 continue
-            pi = [fi.parameters[k] for k in ("K", "T1", "T2")]
-            pf = [fo.parameters[k] for k in ("K", "T1", "q1", "T2", "q2")]
-            models = {f"int: {fi.expression}": lambda w, p=pi: int_response(p, w),
-                      f"fo: {fo.expression}": lambda w, p=pf: fo_response(p, w)}
-            written.append(bode_figure(fi.extra["harmonics"], models, out_dir / f"{stem}-bode.png"))
+            written.append(dft_bode_figure({"int": fi, "fo": fo}, out_dir / f"{stem}-bode.png",
+                                           title=f"{Path(p).name}: valve -> position", make_folder=True))
     return written

@@ -11,8 +11,8 @@ import math
 from pathlib import Path
 
 import click
-from rich.table import Table
-from rich.text import Text
+
+# rich's tables are imported by the commands that print them (start-up, issue 12)
 
 from pservo.cli.context import AppContext, plain
 from pservo.errors import BadInput
@@ -28,25 +28,74 @@ def _g(x, digits=4) -> str:
 @click.argument("run", type=click.Path(exists=True, dir_okay=False, path_type=Path))
 @click.option("--model", "method", type=click.Choice(["tf3", "int", "fo"]), required=True,
               help="tf3: G(s) from a step run; int, fo: H(s), H_FO(s) from a DFT run.")
+@click.option("--delay", is_flag=True, help="int, fo: also fit a dead time T, H(s) exp(-T s).")
+@click.option("--min-snr", type=click.FloatRange(1.0, None), default=10.0, show_default=True,
+              help="int, fo: fit the harmonics up to the first whose Y/U has a relative sigma above 1/MIN_SNR.")
+@click.option("--weighting", type=click.Choice(["noise", "paper"]), default="noise", show_default=True,
+              help="int, fo: minimise the noise-weighted chi2, or the paper's unweighted J.")
 @click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path),
               help="Model file to write (default: <run>-<model>.toml beside the run).")
+@click.option("--plot", type=click.Path(dir_okay=False, path_type=Path),
+              help="int, fo: Bode figure (PNG) of the harmonics with their +-2 sigma, the band and the model.")
 @click.pass_obj
-def fit_cmd(app: AppContext, run, method, output):
-    """Fit a model to an identification run; write a model file, print fit % and J."""
-    from pservo.analysis.fit import fit_run_file
+def fit_cmd(app: AppContext, run, method, delay, min_snr, weighting, output, plot):
+    """Fit a model to an identification run; write a model file, print the parameters
+    with their sigmas, fit %, J and how far the model is from the record."""
+    from pservo.analysis.fit import delay_asked, fit_run_file
 
-    result, path = fit_run_file(run, method, output)
+    from rich.table import Table
+
+    if method == "tf3" and (delay or plot):
+        raise BadInput(f"{'--delay' if delay else '--plot'} applies to the frequency models int and fo, not tf3")
+    if plot is not None and plot.suffix.lower() != ".png":
+        raise BadInput(f"plot file must end in .png, not {plot.name!r}")
+    result, path = fit_run_file(run, method, output, delay=delay, min_snr=min_snr, weighting=weighting)
+    q = result.quality
     table = Table(title=f"{method} fit of {run.name}: {result.expression}", header_style="bold")
     table.add_column("parameter")
     table.add_column("value", justify="right")
     table.add_column("+- 1 sigma", justify="right")
     for name, value in result.parameters.items():
-        table.add_row(name, _g(value, 5), _g(result.uncertainties.get(name), 2))
+        if name in result.on_bound:
+            table.add_row(name, _g(value, 5), "on its bound")
+        else:
+            table.add_row(name, _g(value, 5), _g(result.uncertainties.get(name), 2))
     table.add_row("J", _g(result.J, 4), "")
     table.add_row("fit %", f"{result.fit_percent:.2f}", "")
-    points = "samples" if method == "tf3" else "harmonics"
-    table.caption = f"{result.n_points} {points}; model file {path}"
+    if "max_gain_error_db" in q:
+        table.add_row("largest gain error (dB)", f"{q['max_gain_error_db']:.3g}", "")
+        table.add_row("largest phase error (deg)", f"{q['max_phase_error_deg']:.3g}", "")
+        table.add_row("chi2 / dof (1: residuals at the noise)", f"{q['chi2_per_dof']:.3g}", "")
+    wt = q.get("whiteness")
+    if wt:
+        verdict = "white" if wt["p"] >= 0.05 else "NOT white"
+        table.add_row("whiteness p (Ljung-Box)", f"{wt['p']:.2g} ({verdict})", "")
+    if method == "tf3":
+        table.caption = (f"{result.n_points} samples; whiteness: {wt['test']}, {wt['lags']} lags; "
+                         f"model file {path}")
+    else:
+        lo, hi = q["band_rad_s"]
+        k0, k1 = q["band_harmonics"]
+        table.caption = (f"fitted band {lo:.4g}..{hi:.4g} rad/s: {result.n_points} of {q['harmonics_measured']} "
+                         f"harmonics (k = {k0}..{k1}, Y/U above the noise by {q['min_snr']:g}); errors over the band; "
+                         f"sigmas x {q['sigma_scale']:.3g} for chi2/dof; whiteness: {wt['test']}, {wt['lags']} lags; "
+                         f"model file {path}")
     app.out.print(table)
+    if plot is not None:
+        from pservo.analysis.modelplots import dft_bode_figure
+
+        dft_bode_figure({method: result}, plot, title=f"{run.name}: valve -> position")
+        app.err.print(f"figure {plain(plot)}")
+    for name, value in result.on_bound.items():
+        app.err.print(f"[yellow]note:[/] {name} = {value:g} is on its bound: it has no sigma, and the fit is the "
+                      "best on the bound, not a free optimum")
+    if method != "tf3" and not delay:
+        asked, with_delay = delay_asked(result, min_snr)
+        if asked:
+            T, sT = with_delay.parameters["T"], with_delay.uncertainties["T"]
+            app.err.print(f"[yellow]note:[/] the phase asks for a dead time: the int model with one finds "
+                          f"T = {T * 1e3:.3g} +- {sT * 1e3:.2g} ms (chi2/dof {with_delay.quality['chi2_per_dof']:.3g} "
+                          f"instead of {q['chi2_per_dof']:.3g}); fit it with --delay")
 
 
 @click.command("tune")
@@ -79,6 +128,8 @@ def tune_cmd(app: AppContext, model, controller, output, map_file, map_points, t
              robust_spec, percentile, protocol):
     """Tune a PID or PI^lambda D^mu on a model (valve -> position) for minimum ISE (or --criterion),
     on the model or, with --robust, over a population of models."""
+    from rich.table import Table
+
     from pservo.analysis.tune import TRACK_REFS, optimum_spread, tune_model
     from pservo.store.modelfile import resolve_model
 
@@ -143,6 +194,8 @@ def tune_cmd(app: AppContext, model, controller, output, map_file, map_points, t
 
 
 def _robust_table(app: AppContext, result, crit: str, percentile: float, ms_max: float) -> None:
+    from rich.table import Table
+
     nominal = result.nominal
     t = Table(title=f"nominal and robust gains (robust: minimum p{percentile:g} of {crit} over the population; "
                     f"Ms <= {ms_max:g} on the model)", header_style="bold")
@@ -167,6 +220,9 @@ def _robust_table(app: AppContext, result, crit: str, percentile: float, ms_max:
 @click.pass_obj
 def report_cmd(app: AppContext, runs, fmt, figures):
     """Tables of runs in the paper's Table 1 layout (ISE per reference and controller)."""
+    from rich.table import Table
+    from rich.text import Text
+
     from pservo.analysis import report
     from pservo.cli.sweep_tools import report_sweeps
 

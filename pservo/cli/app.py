@@ -8,14 +8,18 @@ from __future__ import annotations
 import re
 import sys
 import traceback
+import warnings
 from pathlib import Path
 
 import click
 
 from pservo import __version__
 from pservo.cli.context import AppContext
-from pservo.cli.main import EXIT_INTERRUPTED
-from pservo.errors import PservoError
+from pservo.cli.main import EXIT_INTERRUPTED, print_input_warnings
+from pservo.errors import PservoError, PservoNote
+
+#: the largest --seed: run files store it as a 64-bit signed integer
+MAX_SEED = 2**63 - 1
 
 
 class _Group(click.Group):
@@ -23,6 +27,7 @@ class _Group(click.Group):
     line on stderr and its exit status (design.md: 2 for bad usage or input)."""
 
     def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+        print_input_warnings()
         if not standalone_mode:
             return super().main(args, prog_name, complete_var, standalone_mode, **extra)
         try:
@@ -45,7 +50,10 @@ class _Group(click.Group):
 
     def invoke(self, ctx: click.Context):
         try:
-            return super().invoke(ctx)
+            with warnings.catch_warnings():  # the library's notes (PservoNote) as one line on stderr
+                warnings.simplefilter("always", PservoNote)
+                warnings.showwarning = _note_printer(ctx, warnings.showwarning)
+                return super().invoke(ctx)
         except (click.exceptions.Exit, click.exceptions.Abort, click.ClickException):
             raise
         except PservoError as exc:
@@ -62,6 +70,22 @@ def one_line(message: str) -> str:
     text = " ".join(str(message).split())
     # click 8.2: "Missing option '--ref'. Choose from: sine, step, ..." -> "... (choose from sine, step, ...)"
     return re.sub(r"\. Choose from: (.*?)\.?$", r" (choose from \1)", text)
+
+
+def _note_printer(ctx: click.Context, fallback):
+    """A ``warnings.showwarning`` that prints PservoNote as ``pservo: note: ...``
+    (with its hint; nothing under -q) and leaves other warnings to ``fallback``."""
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        if not issubclass(category, PservoNote):
+            return fallback(message, category, filename, lineno, file, line)
+        app = ctx.find_object(AppContext)
+        if app is not None and app.verbosity < 0:
+            return
+        hint = getattr(message, "hint", "")
+        click.echo(f"pservo: note: {one_line(message)}" + (f" ({one_line(hint)})" if hint else ""), err=True)
+
+    return show
 
 
 def _fail(message: str, code: int, ctx: click.Context) -> None:
@@ -89,7 +113,7 @@ def _fail(message: str, code: int, ctx: click.Context) -> None:
     show_default=True,
     help="Folder for run files.",
 )
-@click.option("--seed", type=click.IntRange(min=0), help="Random seed (recorded in every run).")
+@click.option("--seed", type=click.IntRange(0, MAX_SEED), help="Random seed (recorded in every run).")
 @click.option("--realtime", is_flag=True, help="Pace simulated devices to the wall clock.")
 @click.option("-v", "--verbose", count=True, help="More output (tracebacks on errors).")
 @click.option("-q", "--quiet", is_flag=True, help="Only results on stdout, no progress.")
