@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: install test test-fast demo bench clean
+.PHONY: install test test-fast demo bench clean browser
 
 install: $(STAMP)
 
@@ -17,8 +17,15 @@ $(STAMP): pyproject.toml
 	$(PY) -m compileall -q pservo     # byte code now: also where PYTHONDONTWRITEBYTECODE is set
 	touch $(STAMP)
 
-test: $(STAMP)
+test: $(STAMP) browser
 	$(PY) -m pytest -q
+
+# The live view's browser test drives Debian's chromium (playwright never downloads one).
+browser:
+	@command -v chromium >/dev/null 2>&1 || { [ "$$(id -u)" = 0 ] && \
+	  DEBIAN_FRONTEND=noninteractive apt-get update -qq && \
+	  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; } || \
+	  echo "make: no chromium and cannot install it (not root): the browser test will fail saying so" >&2
 
 # the edit-test tier: everything but child processes, wall-clock pacing, CAN processes and slow tests
 test-fast: $(STAMP)

@@ -142,7 +142,7 @@ def dft_bode_figure(fits, path, title: str = "", make_folder: bool = False) -> P
     top.set_title(f"{head}\nfitted band {band[0]:.3g}..{band[1]:.3g} rad/s (harmonics {k0}..{k1}, shaded); "
                   f"models drawn as the sampled response with the held input", fontsize=8.5)
     top.legend(loc="lower left", fontsize=6.5)
-    lo = np.nanmin(np.r_[mag[inside], *(20 * np.log10(np.abs(g)) for g in curves.values())])
+    lo = np.nanmin(np.concatenate([mag[inside], *(20 * np.log10(np.abs(g)).ravel() for g in curves.values())]))
     top.set_ylim(max(lo, np.nanmin(mag)) - 15, np.nanmax(mag) + 10)
     for ax in (top, bottom):
         ax.grid(True, which="both", alpha=0.3)

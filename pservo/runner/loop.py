@@ -222,12 +222,17 @@ def run_loop(
     finish: Callable[[Plan, dict], dict] | None = None,
     watch=(),
     hooks: LoopHooks | None = None,
+    observer=None,
 ) -> LoopOutcome:
     """Execute ``plan``; always leaves the valve at centre and ``runfile`` closed.
 
     ``watch``: sample indices whose values the outcome keeps (``watched``);
     ``finish(plan, watched)`` (optional) returns extra root attributes (e.g. the
-    warm-up's final error per move)."""
+    warm-up's final error per move).
+    ``observer`` (optional, e.g. pservo.view.publish.Publisher, the live view)
+    gets ``start(plan, path=, limits=, paced=)``, then ``sample(k, t, reference,
+    position, p1, p2, age, valve, lateness)`` every tick (it must cost well under
+    a sample time and never wait), then ``end(status, reason, samples, metrics)``."""
     ts = plan.ts
     n = plan.n
     reference = plan.reference
@@ -277,6 +282,8 @@ def run_loop(
     gc_was_enabled = gc.isenabled()
     try:
         controller.reset(measurement=device.read().position, output=0.0)
+        if observer is not None:
+            observer.start(plan, path=runfile.path, limits=monitor.limits, paced=paced)
         if paced:
             gc.collect()
             gc.disable()  # a collection in the loop costs milliseconds
@@ -307,6 +314,8 @@ def run_loop(
                 v = command(wanted)
                 last_valve = v
                 extend((x, v, p1, p2, late))
+                if observer is not None:
+                    observer.sample(k, k * ts, r, x, p1, p2, age, v, late)
                 if u <= u_min or u >= u_max or v != wanted:
                     saturated += 1
                     if not in_sat and sat_events < MAX_SATURATION_EVENTS:
@@ -352,7 +361,13 @@ def run_loop(
     finally:
         if gc_was_enabled:
             gc.enable()
-    return _stop(plan, device, runfile, state, status, reason, hurry, saturated, finish)
+    outcome = _stop(plan, device, runfile, state, status, reason, hurry, saturated, finish)
+    if observer is not None:
+        try:
+            observer.end(outcome.status, outcome.reason, outcome.samples, outcome.metrics)
+        except Exception:  # the view is no part of the run
+            pass
+    return outcome
 
 
 class _State:

@@ -159,11 +159,13 @@ def execute_plan(
     controller: str | Controller | None = None,
     finish: Callable[[Plan, dict], dict] | None = None,
     watch: Callable[[Plan], list[int]] | None = None,
+    observer=None,
 ) -> RunResult:
     """Run a test plan (before its approach) and record it; see the module docstring.
 
     ``controller``: a spec or a Controller; None: the plan's spec. ``watch(full)``:
-    the samples of the plan with its approach whose values ``finish(full, watched)`` needs."""
+    the samples of the plan with its approach whose values ``finish(full, watched)`` needs.
+    ``observer``: the loop's (see :func:`pservo.runner.loop.run_loop`), e.g. the live view's publisher."""
     seed = draw_seed() if seed is None else int(seed)
     control = _controller(plan.controller if controller is None else controller, plan.ts)
     if isinstance(device, Device):
@@ -219,7 +221,7 @@ def execute_plan(
             )
             monitor = SafetyMonitor(rig.limits, dev.valve.centre_v, full.ts)
             outcome = run_loop(full, dev, control, runfile, monitor, stop, paced=paced, progress=progress,
-                               finish=finish, watch=watch)
+                               finish=finish, watch=watch, observer=observer)
             stop.done = True
         finally:
             if owned:
@@ -248,6 +250,7 @@ def run_warmup(
     progress: Callable[[Progress], None] | None = None,
     protocol: str | Path | None = None,
     command_line: str = "",
+    observer=None,
 ) -> RunResult:
     """The warm-up: ``moves`` (default the protocol's 40) seeded random moves
     under the P loop. ``summary["final_errors_m"]``: reference - position at
@@ -256,7 +259,8 @@ def run_warmup(
     seed = draw_seed() if seed is None else int(seed)
     plan = warmup_plan(load_protocol(protocol, "warmup"), seed, moves=moves, ts=ts)
     return execute_plan(plan, device=device, rig_path=rig_path, runs_dir=runs_dir, seed=seed, realtime=realtime,
-                        progress=progress, command_line=command_line, finish=_final_errors, watch=_move_ends)
+                        progress=progress, command_line=command_line, finish=_final_errors, watch=_move_ends,
+                        observer=observer)
 
 
 def _move_ends(plan: Plan) -> list[int]:
@@ -283,6 +287,7 @@ def run_identify(
     amplitude: float | None = None,
     period: float | None = None,
     m: int | None = None,
+    observer=None,
 ) -> RunResult:
     """Identification under the P loop: ``kind`` "step" (point-to-point
     steps; the run's ``steps`` attribute lists [t_s, from_m, to_m] and each is
@@ -303,7 +308,7 @@ def run_identify(
         return {key: full.attrs[key]}
 
     result = execute_plan(plan, device=device, rig_path=rig_path, runs_dir=runs_dir, seed=seed, realtime=realtime,
-                          progress=progress, command_line=command_line, finish=finish)
+                          progress=progress, command_line=command_line, finish=finish, observer=observer)
     return result
 
 
@@ -324,6 +329,7 @@ def run_track(
     progress: Callable[[Progress], None] | None = None,
     protocol: str | Path | None = None,
     command_line: str = "",
+    observer=None,
 ) -> RunResult:
     """A tracking test: ``ref`` sine, step, ramp or multistep with
     ``controller`` (pid, fopid, a file, an expression, or a Controller; default
@@ -334,4 +340,4 @@ def run_track(
                       frequency=frequency, duration=duration, ts=ts)
     return execute_plan(plan, device=device, rig_path=rig_path, runs_dir=runs_dir, seed=seed, realtime=realtime,
                         progress=progress, command_line=command_line,
-                        controller=None if spec is not None or controller is None else controller)
+                        controller=None if spec is not None or controller is None else controller, observer=observer)
