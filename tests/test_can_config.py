@@ -148,7 +148,7 @@ def test_silent_node_is_device_error_and_only_centre_was_sent(layout):
     rig = with_can(can_rig(layout, "lockstep"), open_timeout_s=0.2)
     listener = can.Bus(interface="virtual", channel=rig.raw["can"]["channel"])
     try:
-        with pytest.raises(DeviceError, match="no sensor frame .* within 0.2 s") as exc:
+        with pytest.raises(DeviceError, match="no sensor frame .*within 0.2 s") as exc:
             open_can_device(rig)
         one_line(exc)
         layout_ = make_layout(parse_can_section(rig.raw, rig.path))
@@ -158,7 +158,10 @@ def test_silent_node_is_device_error_and_only_centre_was_sent(layout):
     finally:
         listener.shutdown()
     kinds = [r.kind for r in sent]
-    assert kinds.count("start") >= 2  # asked again while waiting
+    if layout == "dbc":
+        assert kinds.count("start") >= 2  # asked again while waiting
+    else:  # a CANopen master first resets the node's communication (NMT 0x82) and waits for its boot-up
+        assert [r.counter for r in sent if r.kind == "start"][0] == 0x82
     commands = [r.valve_v for r in sent if r.kind == "command"]
     assert commands == [pytest.approx(5.0)]  # the valve was never left off centre
 
@@ -277,10 +280,13 @@ def test_a_node_in_another_layout_is_named_as_such():
     from pservo.devices.can.emulator import Emulator
 
     served = can_rig("dbc", "free")
-    other = with_can(can_rig("canopen", "free"), channel=served.raw["can"]["channel"], open_timeout_s=0.3)
-    emulator = Emulator(served, seed=1).start()
+    # a node not started sends only its heartbeat (NODE_STATUS, every 0.1 s): 0.5 s hears a few
+    other = with_can(can_rig("canopen", "free"), channel=served.raw["can"]["channel"], open_timeout_s=0.5)
+    from tests.test_can_support import RampPlant
+
+    emulator = Emulator(served, plant=RampPlant(), seed=1).start()
     try:
-        with pytest.raises(DeviceError, match="frames arrive .* none is a sensor frame of this rig's layout") as exc:
+        with pytest.raises(DeviceError, match="frames arrive .* (none is a sensor frame of this rig's layout|no boot-up)") as exc:
             open_can_device(other)
         one_line(exc)
     finally:

@@ -176,7 +176,9 @@ def test_a_second_master_on_the_rig_fails_the_device(layout):
         assert device.stats["other_master"] == 0  # our own frames (echoed or not) are ours
         second = CanDevice(parse_can_section(rig.raw, rig.path), rig.valve, rig=rig)
         try:
-            with pytest.raises(DeviceError, match="another client is commanding this rig"):
+            # CANopen: the second master's NMT reset communication reboots the node under the first
+            expected = "another client is commanding this rig" if layout == "dbc" else "boot-up frame during the run"
+            with pytest.raises(DeviceError, match=expected):
                 for k in range(50):
                     second.command(CENTRE + 0.01 * (k + 1))
                     device.command(CENTRE - 0.01 * (k + 1))
@@ -184,7 +186,7 @@ def test_a_second_master_on_the_rig_fails_the_device(layout):
                     device.read()
         finally:
             second.close()
-        assert device.stats["other_master"] >= 3
+        assert device.stats["other_master"] >= 3 or layout == "canopen"
 
 
 def test_a_client_that_finds_another_master_sends_nothing_more():

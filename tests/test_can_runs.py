@@ -92,8 +92,9 @@ def test_runner_over_can_equals_the_runner_on_sim(tmp_path, layout, lsb):
     [
         ("dbc", dict(silence_after_s=0.0), "watchdog"),
         ("canopen", dict(drop_fraction=1.0), "watchdog"),
-        ("dbc", dict(delay_s=0.2), "watchdog"),
-        ("canopen", dict(bus_off_after_s=0.0), "bus-off"),
+        ("dbc", dict(delay_s=0.2), ("watchdog", "command-to-sensor delay")),  # whichever sees it first
+        ("canopen", dict(bus_off_after_s=0.0), "EMCY 0x8120 (CAN in error passive mode)"),  # its last words
+        ("dbc", dict(bus_off_after_s=0.0), "bus-off"),
     ],
 )
 def test_fault_during_a_run_fails_it_safely(tmp_path, layout, fault, words):
@@ -109,7 +110,7 @@ def test_fault_during_a_run_fails_it_safely(tmp_path, layout, fault, words):
         result = track(tmp_path, device, duration=1.0, progress=inject)
         assert injected
         assert result.status == "failed"
-        assert words in result.reason
+        assert any(w in result.reason for w in ((words,) if isinstance(words, str) else words))
         finished_safely(result, emulator)
 
 

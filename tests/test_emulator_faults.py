@@ -28,7 +28,8 @@ def ticks(device, n: int, valve_v: float = 6.0):
 
 @pytest.mark.parametrize("layout", ["dbc", "canopen"])
 def test_dropped_frames_show_as_stale_samples(layout):
-    rig = can_rig(layout, "lockstep", reply_timeout_s=0.1)
+    # each lost answer costs the 0.1 s reply timeout: the node's command timeout (its EMCY) must be longer
+    rig = can_rig(layout, "lockstep", reply_timeout_s=0.1, command_timeout_s=1.0)
     with served(rig, plant=RampPlant(), seed=5) as (emulator, device):
         emulator.inject(drop_fraction=0.3)
         samples = ticks(device, 40) + [device.read()]  # the answers to SYNC 1..40
@@ -103,7 +104,7 @@ def test_silence_in_free_mode_ages_with_the_wall_clock():
 def test_bus_off_raises_device_error_and_the_node_centres_by_timeout(layout):
     rig = can_rig(layout, "lockstep", reply_timeout_s=0.02, command_timeout_s=0.2)
     with served(rig, plant=RampPlant(), faults=Faults(bus_off_after_s=0.01)) as (emulator, device):
-        with pytest.raises(DeviceError, match="bus-off"):
+        with pytest.raises(DeviceError, match="bus-off|EMCY 0x8120"):  # CANopen: the node's EMCY comes first
             ticks(device, 50, valve_v=6.5)
         assert emulator.bus_off
         assert emulator.valve_v == 6.5  # the node holds its output for now ...
@@ -150,11 +151,11 @@ def test_bus_off_in_free_mode_raises_at_the_next_read():
         device.read()
         emulator.inject(bus_off_after_s=0.0)
         assert wait_until(lambda: emulator.bus_off, 1.0)
-        with pytest.raises(DeviceError, match="bus-off"):
+        with pytest.raises(DeviceError, match="bus-off|EMCY 0x8120"):
             for _ in range(100):
                 device.read()
                 time.sleep(0.002)
-        with pytest.raises(DeviceError, match="bus-off"):
+        with pytest.raises(DeviceError, match="bus-off|EMCY 0x8120"):
             device.command(6.0)  # refused: the bus failed, only centre is still tried
     assert emulator.valve_v == CENTRE
 

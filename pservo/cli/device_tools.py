@@ -66,18 +66,20 @@ def check(app: AppContext, duration: float, fmt: str) -> None:
 @click.option("--channel", help="Override the rig file's channel.")
 @click.option("--drop", type=click.FloatRange(0.0, 1.0), default=0.0, show_default=True, help="Fraction of sensor frames dropped.")
 @click.option("--delay", type=click.FloatRange(0.0, 10.0), default=0.0, show_default=True, help="Every sensor frame sent this late (s).")
-@click.option("--stuck-after", type=click.FloatRange(min=0.0), help="Position sensor frozen from this plant time on (s).")
-@click.option("--silence-after", type=click.FloatRange(min=0.0), help="No sensor frames from this plant time on (s).")
-@click.option("--bus-off-after", type=click.FloatRange(min=0.0), help="Bus-off from this plant time on (s).")
+@click.option("--stuck-after", type=click.FloatRange(min=0.0), help="Position sensor frozen from this time of the run on (s; the run starts at NMT start or the first command).")
+@click.option("--silence-after", type=click.FloatRange(min=0.0), help="No sensor frames from this time of the run on (s).")
+@click.option("--bus-off-after", type=click.FloatRange(min=0.0), help="Bus-off from this time of the run on (s).")
+@click.option("--sensor-fail-after", type=click.FloatRange(min=0.0), help="A detected sensor failure (EMCY, no sensor frames) from this time of the run on (s).")
 @click.pass_obj
-def emulate(app: AppContext, rig_path, duration, mode, interface, channel, drop, delay, stuck_after, silence_after, bus_off_after) -> None:
+def emulate(app: AppContext, rig_path, duration, mode, interface, channel, drop, delay, stuck_after, silence_after, bus_off_after, sensor_fail_after) -> None:
     """Serve the simulated rig on a CAN bus, frame for frame as the rig file
     describes the real one, until Ctrl-C/SIGTERM or --duration; exits 0."""
     from pservo.devices.can import Emulator, Faults
     from pservo.devices.can.emulator import rig_for_emulation
 
     rig = rig_for_emulation(rig_path or app.rig, mode=mode, interface=interface, channel=channel)
-    faults = Faults(drop_fraction=drop, delay_s=delay, stuck_after_s=stuck_after, silence_after_s=silence_after, bus_off_after_s=bus_off_after)
+    faults = Faults(drop_fraction=drop, delay_s=delay, stuck_after_s=stuck_after, silence_after_s=silence_after,
+                    bus_off_after_s=bus_off_after, sensor_fail_after_s=sensor_fail_after)
     emulator = Emulator(rig, faults=faults, seed=app.seed)
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}

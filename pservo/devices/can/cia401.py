@@ -28,7 +28,10 @@ from pservo.devices.can.layout import Layout
 from pservo.errors import BadInput
 
 NMT_START = 0x01
-_KEYS = {"eds", "node_id", "rpdo", "tpdo", "counter_index"}
+_KEYS = {"eds", "node_id", "rpdo", "tpdo", "counter_index", "profile", "vendor_id", "product_code", "revision",
+         "rpdo_mapping", "tpdo_mapping", "sdo_timeout_s", "heartbeat_timeout_s"}
+#: what a rig file may require of the node's identity (0x1018 sub 1..3)
+IDENTITY_KEYS = {"vendor_id": 1, "product_code": 2, "revision": 3}
 
 
 def load_eds(path, node_id: int):
@@ -64,15 +67,21 @@ def _default(od, index: int, subindex: int, where: str) -> int:
 class _Pdo:
     """One PDO: its COB-ID and its mapped variables with their byte offsets."""
 
-    def __init__(self, od, comm: int, mapping: int, where: str):
-        cob_id = _default(od, comm, 1, where)
+    def __init__(self, od, comm: int, mapping: int, where: str, *, entries: list[int] | None = None, cob_id: int | None = None):
+        """The PDO as the EDS defines it, or with the given mapping ``entries`` and ``cob_id``."""
+        cob_id = _default(od, comm, 1, where) if cob_id is None else cob_id
         if cob_id & 0x80000000:
             raise BadInput(f"{where}: PDO {comm:#06x} is disabled (COB-ID bit 31 set)")
+        self.comm, self.mapping = comm, mapping
         self.cob_id = cob_id & 0x1FFFFFFF
         self.entries: list[tuple[ODVariable, int, int]] = []  # (variable, byte offset, byte size)
+        if entries is None:
+            entries = [_default(od, mapping, sub, where) for sub in range(1, _default(od, mapping, 0, where) + 1)]
+        self.raw_entries = list(entries)
         offset = 0
-        for sub in range(1, _default(od, mapping, 0, where) + 1):
-            entry = _default(od, mapping, sub, where)
+        for entry in entries:
+            if isinstance(entry, bool) or not isinstance(entry, int) or not 0 <= entry <= 0xFFFFFFFF:
+                raise BadInput(f"{where}: PDO mapping entry {entry!r} is not a 32-bit integer")
             index, subindex, bits = entry >> 16, (entry >> 8) & 0xFF, entry & 0xFF
             var = _variable(od, index, subindex, where)
             if bits % 8 or bits != len(var):
@@ -127,8 +136,31 @@ class Cia401Layout(Layout):
             numbers[key] = n
         od = load_eds(self.path, self.node_id)
         here = f"EDS file {self.path}"
-        self.rpdo = _Pdo(od, 0x1400 + numbers["rpdo"] - 1, 0x1600 + numbers["rpdo"] - 1, here)
-        self.tpdo = _Pdo(od, 0x1800 + numbers["tpdo"] - 1, 0x1A00 + numbers["tpdo"] - 1, here)
+        maps = {}
+        for key in ("rpdo_mapping", "tpdo_mapping"):
+            value = table.get(key)
+            if value is not None and (not isinstance(value, list) or not value or len(value) > 8):
+                raise BadInput(f"{where}: {key} must be a list of 1..8 mapping entries (index << 16 | sub << 8 | bits)")
+            maps[key] = value
+        self.profile = table.get("profile", 401)
+        if isinstance(self.profile, bool) or not isinstance(self.profile, int) or not 0 <= self.profile <= 0xFFFF:
+            raise BadInput(f"{where}: profile must be a CiA profile number (e.g. 401), not {self.profile!r}")
+        self.identity = {}
+        for key in IDENTITY_KEYS:
+            value = table.get(key)
+            if value is not None:
+                if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= 0xFFFFFFFF:
+                    raise BadInput(f"{where}: {key} must be a 32-bit integer, not {value!r}")
+                self.identity[key] = value
+        self.sdo_timeout_s = table.get("sdo_timeout_s", 0.5)
+        self.heartbeat_timeout_s = table.get("heartbeat_timeout_s")
+        for key in ("sdo_timeout_s", "heartbeat_timeout_s"):
+            value = getattr(self, key)
+            if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0):
+                raise BadInput(f"{where}: {key} must be a positive time (s), not {value!r}")
+        self.rpdo = _Pdo(od, 0x1400 + numbers["rpdo"] - 1, 0x1600 + numbers["rpdo"] - 1, here + f" / {where} rpdo_mapping", entries=maps["rpdo_mapping"])
+        self.tpdo = _Pdo(od, 0x1800 + numbers["tpdo"] - 1, 0x1A00 + numbers["tpdo"] - 1, here + f" / {where} tpdo_mapping", entries=maps["tpdo_mapping"])
+        self.mapping_given = {k: v is not None for k, v in maps.items()}
         self.sync_id = _default(od, 0x1005, 0, here) & 0x7FF if 0x1005 in od else 0x80
         self.heartbeat_id = 0x700 + self.node_id
 
@@ -152,6 +184,11 @@ class Cia401Layout(Layout):
         self._register(self.sync_id, "sync")
         self._register(0x000, "start")
         self._register(self.heartbeat_id, "heartbeat")
+        self.emcy_id = (_default(od, 0x1014, 0, here) & 0x7FF) if 0x1014 in od else 0x80 + self.node_id
+        self._register(self.emcy_id, "emcy")
+        self._register(0x600 + self.node_id, "sdo_request")
+        self._register(0x580 + self.node_id, "sdo_response")
+        self.od = od
 
     @staticmethod
     def _raw(value: float, bounds: tuple[int, int]) -> int:
@@ -191,12 +228,12 @@ class Cia401Layout(Layout):
         counter = int(raw[self._counter_key]) if self._counter_key is not None else 0
         return {q: float(raw[key]) for q, (key, _) in self._sensor_keys.items()}, counter
 
-    def _encode_start(self) -> bytes:
-        return bytes([NMT_START, self.node_id])
+    def _encode_nmt(self, command: int) -> bytes:
+        return bytes([command, self.node_id])
 
-    def _decode_start(self, data: bytes) -> bool:
-        # NMT start addressed to this node or to all nodes (node id 0)
-        return len(data) >= 2 and data[0] == NMT_START and data[1] in (0, self.node_id)
+    def _decode_nmt(self, data: bytes) -> int | None:
+        # an NMT command addressed to this node or to all nodes (node id 0)
+        return data[0] if len(data) >= 2 and data[1] in (0, self.node_id) else None
 
     def _encode_heartbeat(self, state: int, counter: int) -> bytes:
         return bytes([state & 0x7F])
@@ -204,5 +241,25 @@ class Cia401Layout(Layout):
     def _decode_heartbeat(self, data: bytes) -> tuple[int, int]:
         return data[0] & 0x7F, 0
 
+    def remap(self, which: str, entries: list[int], cob_id: int) -> None:
+        """Use the node's present mapping and COB-ID of its RPDO or TPDO (the node
+        side after a master remapped it by SDO). BadInput if the pservo signals are
+        no longer in it."""
+        old = getattr(self, which)
+        new = _Pdo(self.od, old.comm, old.mapping, f"node {self.node_id} {which}", entries=entries, cob_id=cob_id)
+        if which == "rpdo" and new.position(*self._valve_key) is None:
+            raise BadInput(f"node {self.node_id}: the RPDO no longer maps the valve")
+        if which == "tpdo" and any(new.position(*key) is None for key, _ in self._sensor_keys.values()):
+            raise BadInput(f"node {self.node_id}: the TPDO no longer maps every sensor")
+        if which == "tpdo" and self._counter_key is not None and new.position(*self._counter_key) is None:
+            self._counter_key = None
+        kind = "command" if which == "rpdo" else "sensors"
+        if new.cob_id != old.cob_id:
+            self._kinds.pop(old.cob_id, None)
+            self._extended.discard(old.cob_id)
+            self._register(new.cob_id, kind)
+        setattr(self, which, new)
+
     def describe(self) -> dict:
-        return {**super().describe(), "eds": str(self.path), "node_id": self.node_id}
+        return {**super().describe(), "eds": str(self.path), "node_id": self.node_id,
+                "rpdo_mapping": [hex(e) for e in self.rpdo.raw_entries], "tpdo_mapping": [hex(e) for e in self.tpdo.raw_entries]}

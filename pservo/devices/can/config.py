@@ -15,6 +15,7 @@ Read from :attr:`pservo.store.rigfile.Rig.raw` (the common ``[device]``,
     command_timeout_s = 0.1         # node centres its valve when commands stop this long
     reply_timeout_s = 0.05          # lockstep: longest wait for the tick's sensor frame
     open_timeout_s = 1.0            # first sensor frame must arrive within this
+    max_delay_s = 0.025             # a measured command-to-sensor delay above this stops the run
     bus_options = { port = 43113 }  # extra keyword arguments for can.Bus
 
     [can.dbc]                       # layout = "dbc"
@@ -55,6 +56,7 @@ SENSORS = ("position", "p1", "p2")
 _TOP_KEYS = {
     "interface", "channel", "bitrate", "layout", "mode", "sample_time_s", "heartbeat_period_s",
     "command_timeout_s", "reply_timeout_s", "open_timeout_s", "bus_options", "dbc", "canopen", "signals",
+    "max_delay_s",
 }
 
 
@@ -95,6 +97,7 @@ class CanConfig:
     command_timeout_s: float = 0.1
     reply_timeout_s: float = 0.05
     open_timeout_s: float = 1.0
+    max_delay_s: float | None = 0.025  #: a measured command-to-sensor delay above this fails the device (None: not checked)
     bus_options: dict = field(default_factory=dict)
     signals: dict = field(default_factory=dict)  #: quantity -> SignalSpec
     dbc: dict = field(default_factory=dict)  #: the [can.dbc] table, with ``file`` resolved
@@ -227,6 +230,7 @@ def parse_can_section(raw: dict, rig_path: Path | None = None) -> CanConfig:
         command_timeout_s=_number(section, "command_timeout_s", here, 0.1),
         reply_timeout_s=_number(section, "reply_timeout_s", here, 0.05),
         open_timeout_s=_number(section, "open_timeout_s", here, 1.0),
+        max_delay_s=_number(section, "max_delay_s", here, 0.025),
         bus_options=dict(bus_options),
         signals=signals,
         dbc=dbc,

@@ -24,7 +24,7 @@ MESSAGE_KEYS = {
     "status_message": "NODE_STATUS",
 }
 SIGNAL_KEYS = {"counter_signal": "Counter", "control_signal": "Command", "state_signal": "State"}
-START = 1  #: NODE_CTRL Command value: start
+START = 1  #: NODE_CTRL Command value: start (the NMT command specifiers: 2 stop, 128 pre-operational, 129/130 resets)
 
 
 def load_dbc(path):
@@ -157,13 +157,15 @@ class DbcLayout(Layout):
         return self._encode(self.sync, {self._sig["counter_signal"]: counter})
 
     def _decode_sync(self, data: bytes) -> int:
+        if not data:  # a SYNC without its counter byte (CiA 301 allows both): counter 0
+            return 0
         return self._counter(self._decode(self.sync, data))
 
-    def _encode_start(self) -> bytes:
-        return self._encode(self.control, {self._sig["control_signal"]: START})
+    def _encode_nmt(self, command: int) -> bytes:
+        return self._encode(self.control, {self._sig["control_signal"]: command})
 
-    def _decode_start(self, data: bytes) -> bool:
-        return int(self._decode(self.control, data)[self._sig["control_signal"]]) == START
+    def _decode_nmt(self, data: bytes) -> int | None:
+        return int(self._decode(self.control, data)[self._sig["control_signal"]])
 
     def _encode_heartbeat(self, state: int, counter: int) -> bytes:
         return self._encode(self.status, {self._sig["state_signal"]: state, self._sig["counter_signal"]: counter})

@@ -44,13 +44,18 @@ import can
 
 from pservo.devices.base import Device, Sample, ValveRange
 from pservo.devices.can.config import CanConfig, parse_can_section
-from pservo.devices.can.layout import NMT_STATES, Layout, Received, make_layout
+from pservo.devices.can.layout import (
+    MASTER_KINDS, NMT_PRE_OPERATIONAL, NMT_RESET_COMMUNICATION, NMT_STATES, OPERATIONAL, Layout, Received, make_layout,
+)
 from pservo.errors import BadInput, DeviceError
 
 _START_RETRY_S = 0.05  # start request repeated this often while the node has not answered
 _DRAIN_MAX = 10_000  # frames taken off the bus per read at most (a flood cannot hang the loop)
 _SENT_KEPT = 512  # our latest command/SYNC frames remembered, to recognise their echoes
 _OTHER_MASTER_FRAMES = 3  # frames of another master that fail the device
+_RESET_RETRY_S = 0.3  # NMT reset communication repeated this often until the boot-up comes
+_PROBE_S = 0.1  # free mode: a delay probe (SYNC) this often
+_LATE_PROBES = 3  # delay measurements in a row above max_delay_s that fail the device
 
 
 # Linux socket options (linux/in.h, linux/in6.h): with them at 0 a socket bound to
@@ -98,6 +103,15 @@ def open_bus(config: CanConfig) -> can.BusABC:
         raise DeviceError(f"CAN interface {config.interface!r} channel {config.channel!r} cannot be opened: {first}") from None
 
 
+class SdoError(DeviceError):
+    """An SDO transfer the node aborted (``code``) or did not answer."""
+
+    def __init__(self, message: str, code: int | None = None, timeout: bool = False):
+        super().__init__(message)
+        self.code = code
+        self.timeout = timeout
+
+
 class CanDevice(Device):
     """The rig's I/O node on a CAN bus. ``bus``: an open python-can bus to use
     (not shut down on close), else one is opened from the config."""
@@ -120,7 +134,7 @@ class CanDevice(Device):
         self.layout = layout if layout is not None else make_layout(config)
         # our own frames, which udp_multicast (and a loopback interface) hands back to us:
         # dropped before decoding (a few us each, one per tick)
-        self._own_ids = self.layout.ids_of("command", "sync", "start")
+        self._own_ids = self.layout.ids_of(*MASTER_KINDS)
         self._yielded = False  # another master drives the rig: this client sends nothing more
         self._master_ids = self.layout.ids_of("command", "sync")
         # the command and SYNC frames we sent lately, to tell their echoes from another master's
@@ -142,6 +156,20 @@ class CanDevice(Device):
         # foreign: ignored frames of other ids; other_master: command/SYNC frames we did not send
         self.node_state: int | None = None
         self._node_seen = -math.inf
+        self.node_info: dict = {}  #: what the node said about itself (SDO, CANopen): recorded in describe()
+        self._booted = False  # a boot-up frame came (after our reset)
+        self._started = False  # the node answered the start: from here on heartbeat and EMCY are watched
+        self._sdo_reply: bytes | None = None
+        self._sync_sent: dict[int, float] = {}  # SYNC counter -> monotonic send time (delay measurement)
+        self._next_probe = 0.0
+        self._probe_counter = 0
+        self.delay_s = math.nan  #: the latest measured command-to-sensor delay (s)
+        self.delay_max_s = math.nan  #: the largest one
+        self._late_probes = 0
+        self.emcy: list[tuple[float, int, int]] = []  #: EMCY received: (monotonic time, code, error register)
+        self._hb_timeout = self._heartbeat_timeout()
+        self.trace = None  #: the CAN trace writer (start_trace), if any
+        self.trace_path = None
         try:
             self._connect()
         except BaseException:
@@ -149,8 +177,21 @@ class CanDevice(Device):
             raise
 
     # opening and closing ------------------------------------------------------
+    def _heartbeat_timeout(self) -> float | None:
+        """Longest gap between node heartbeats before the link counts as lost (None: not watched)."""
+        if self.layout._heartbeat_id() is None:
+            return None
+        given = getattr(self.layout, "heartbeat_timeout_s", None)
+        return given if given is not None else 3.0 * self.config.heartbeat_period_s + 0.05
+
     def _connect(self) -> None:
-        """Ask the node to start and wait for its first sensor frame (tick 0)."""
+        """CANopen: reset the node's communication and wait for its boot-up, read and
+        check who it is, configure it by SDO; then (both layouts) ask it to start
+        and wait for its first sensor frame (tick 0)."""
+        if self.layout.name == "canopen":
+            self._boot_node()
+            self._identify()
+            self._configure()
         deadline = time.monotonic() + self.config.open_timeout_s
         next_start = time.monotonic()
         while not self._have:
@@ -175,6 +216,179 @@ class CanDevice(Device):
             self._take(self._recv(max(0.0, remaining)))
             self._check_bus()
         self._fresh_tick = 0
+        self._started = True
+        self._node_seen = time.monotonic()  # heartbeats are watched from here on
+        self._next_probe = time.monotonic()
+
+    def _boot_node(self) -> None:
+        """NMT reset communication until the node's boot-up frame (0x700 + id, 0x00) comes."""
+        deadline = time.monotonic() + self.config.open_timeout_s
+        next_reset = time.monotonic()
+        while not self._booted:
+            now = time.monotonic()
+            if now >= deadline:
+                where = f"{self.config.interface} {self.config.channel!r}"
+                if self.stats["foreign"] or self.stats["malformed"]:
+                    raise DeviceError(
+                        f"frames arrive on {where} but no boot-up from CANopen node {self.layout.node_id} within "
+                        f"{self.config.open_timeout_s:g} s of NMT reset communication: do the node (or `pservo "
+                        "emulate --rig`) and --rig describe the same node id and layout?"
+                    )
+                raise DeviceError(
+                    f"no sensor frame and no boot-up from CANopen node {self.layout.node_id} on {where} within "
+                    f"{self.config.open_timeout_s:g} s of NMT reset communication "
+                    "(is the rig or `pservo emulate` running?)"
+                )
+            if now >= next_reset:
+                self._send(self.layout.nmt_frame(NMT_RESET_COMMUNICATION))
+                next_reset = now + _RESET_RETRY_S
+            self._take(self._recv(max(0.0, min(deadline, next_reset) - now)))
+            self._check_bus()
+
+    def _identify(self) -> None:
+        """SDO: device type and identity; refuse a node the rig file does not name."""
+        lay = self.layout
+        info = self.node_info
+        device_type = int.from_bytes(self.sdo_upload(0x1000, 0)[:4], "little")
+        info["device_type"] = f"{device_type:#010x}"
+        profile = device_type & 0xFFFF
+        info["profile"] = profile
+        identity = {}
+        highest = self.sdo_upload(0x1018, 0)[0]
+        for key, sub in (("vendor_id", 1), ("product_code", 2), ("revision", 3), ("serial", 4)):
+            if sub <= highest:
+                identity[key] = int.from_bytes(self.sdo_upload(0x1018, sub)[:4], "little")
+        info["identity"] = {k: f"{v:#010x}" for k, v in identity.items()}
+        for index, key in ((0x1008, "device_name"), (0x1009, "hardware_version"), (0x100A, "software_version")):
+            try:
+                info[key] = self.sdo_upload(index, 0).decode("ascii", "replace").rstrip("\0")
+            except SdoError:
+                pass  # optional objects
+        where = f"CANopen node {lay.node_id} on {self.config.interface} {self.config.channel!r}"
+        if profile != lay.profile:
+            raise DeviceError(
+                f"{where} is a CiA {profile} device (0x1000 = {device_type:#010x}); the rig file names a CiA "
+                f"{lay.profile} node: refusing to drive it"
+            )
+        for key, want in lay.identity.items():
+            if identity.get(key) != want:
+                got = identity.get(key)
+                raise DeviceError(
+                    f"{where}: identity {key} is {'missing' if got is None else f'{got:#010x}'}, the rig file "
+                    f"names {want:#010x}: refusing to drive it"
+                )
+
+    def _configure(self) -> None:
+        """SDO: what the run relies on (docs/can.md): PDO mapping if the rig file gives
+        one, transmission types (SYNC in lockstep, event timer in free mode), heartbeat
+        producer time, analogue input interrupts, output error mode = centre value."""
+        lay = self.layout
+        od = lay.od
+        ts_ms = self.config.sample_time_s * 1e3
+        for which in ("rpdo", "tpdo"):
+            pdo = getattr(lay, which)
+            if lay.mapping_given[f"{which}_mapping"]:
+                self._sdo_write(pdo.comm, 1, pdo.cob_id | 0x80000000)  # disabled while it is remapped
+                self._sdo_write(pdo.mapping, 0, 0)
+                for sub, entry in enumerate(pdo.raw_entries, start=1):
+                    self._sdo_write(pdo.mapping, sub, entry)
+                self._sdo_write(pdo.mapping, 0, len(pdo.raw_entries))
+                self._sdo_write(pdo.comm, 1, pdo.cob_id)
+            self._sdo_write(pdo.comm, 2, 1 if self.config.lockstep else 0xFF)
+        if not self.config.lockstep:
+            if abs(ts_ms - round(ts_ms)) > 1e-9 or round(ts_ms) < 1:
+                raise BadInput(f"{self.config.where} [can]: sample_time_s {self.config.sample_time_s:g} s is not a whole number "
+                               "of ms, which a CANopen event timer (0x1800 sub 5) needs")
+            self._sdo_write(lay.tpdo.comm, 5, round(ts_ms), optional=True)
+        self._sdo_write(0x1017, 0, round(self.config.heartbeat_period_s * 1e3))
+        self._sdo_write(0x6423, 0, 0 if self.config.lockstep else 1, optional=True)
+        centre = lay.signals["valve"].scaling.to_node(self.valve.centre_v)
+        self._sdo_write(0x6443, 1, 1, optional=True)  # 1: switch to the error value on a communication fault
+        self._sdo_write(0x6444, 1, round(centre), optional=True)
+        self.node_info["configured"] = True
+
+    def _sdo_write(self, index: int, sub: int, value, *, optional: bool = False):
+        """SDO download of one object, encoded by its EDS data type; ``optional``
+        objects missing from the EDS are skipped."""
+        from pservo.devices.can.cia401 import _variable
+
+        try:
+            var = _variable(self.layout.od, index, sub, "EDS")
+        except BadInput:
+            if optional:
+                return None
+            raise
+        self.sdo_download(index, sub, var.encode_raw(value))
+        return None
+
+    # SDO client -----------------------------------------------------------------------
+    def _sdo_exchange(self, request: bytes, what: str) -> bytes:
+        """Send one SDO request, wait for the node's answer (SdoError on abort or timeout)."""
+        self._sdo_reply = None
+        self._send(can.Message(arbitration_id=0x600 + self.layout.node_id, data=request, is_extended_id=False))
+        timeout = self.layout.sdo_timeout_s
+        deadline = time.monotonic() + timeout
+        while self._sdo_reply is None:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                abort = bytes([0x80]) + request[1:4] + (0x05040000).to_bytes(4, "little")
+                self._send(can.Message(arbitration_id=0x600 + self.layout.node_id, data=abort, is_extended_id=False))
+                raise SdoError(f"SDO {what}: no answer from node {self.layout.node_id} within {timeout:g} s", timeout=True)
+            self._take(self._recv(remaining))
+            self._check_bus()
+        reply = self._sdo_reply
+        if reply[0] == 0x80:
+            from pservo.devices.can.node import abort_text
+
+            code = int.from_bytes(reply[4:8], "little")
+            raise SdoError(f"SDO {what}: node {self.layout.node_id} aborted with {code:#010x} ({abort_text(code)})", code=code)
+        return reply
+
+    def sdo_upload(self, index: int, sub: int) -> bytes:
+        """Read one object by SDO (expedited or segmented); its bytes."""
+        what = f"upload of {index:#06x} sub {sub}"
+        head = index.to_bytes(2, "little") + bytes([sub])
+        reply = self._sdo_exchange(bytes([0x40]) + head + bytes(4), what)
+        if reply[0] >> 5 != 2 or reply[1:4] != head:
+            raise SdoError(f"SDO {what}: unexpected answer {reply.hex()}")
+        if reply[0] & 0x02:  # expedited
+            n = (reply[0] >> 2) & 0x3 if reply[0] & 0x01 else 0
+            return bytes(reply[4 : 8 - n])
+        size = int.from_bytes(reply[4:8], "little") if reply[0] & 0x01 else None
+        data, toggle = b"", 0
+        while True:
+            seg = self._sdo_exchange(bytes([0x60 | toggle << 4]) + bytes(7), what)
+            if seg[0] >> 5 != 0 or (seg[0] >> 4) & 1 != toggle:
+                raise SdoError(f"SDO {what}: segment out of order {seg.hex()}")
+            data += seg[1 : 8 - ((seg[0] >> 1) & 0x7)]
+            if seg[0] & 0x01:
+                break
+            toggle ^= 1
+        if size is not None and len(data) != size:
+            raise SdoError(f"SDO {what}: {len(data)} bytes, the node announced {size}")
+        return data
+
+    def sdo_download(self, index: int, sub: int, data: bytes) -> None:
+        """Write one object by SDO (expedited up to 4 bytes, else segmented)."""
+        what = f"download of {index:#06x} sub {sub}"
+        head = index.to_bytes(2, "little") + bytes([sub])
+        if len(data) <= 4:
+            reply = self._sdo_exchange(bytes([0x23 | (4 - len(data)) << 2]) + head + data.ljust(4, b"\0"), what)
+            if reply[0] >> 5 != 3:
+                raise SdoError(f"SDO {what}: unexpected answer {reply.hex()}")
+            return
+        reply = self._sdo_exchange(bytes([0x21]) + head + len(data).to_bytes(4, "little"), what)
+        if reply[0] >> 5 != 3:
+            raise SdoError(f"SDO {what}: unexpected answer {reply.hex()}")
+        toggle = 0
+        for pos in range(0, len(data), 7):
+            chunk = data[pos : pos + 7]
+            last = pos + 7 >= len(data)
+            cmd = toggle << 4 | (7 - len(chunk)) << 1 | int(last)
+            reply = self._sdo_exchange(bytes([cmd]) + chunk.ljust(7, b"\0"), what)
+            if reply[0] >> 5 != 1 or (reply[0] >> 4) & 1 != toggle:
+                raise SdoError(f"SDO {what}: unexpected segment answer {reply.hex()}")
+            toggle ^= 1
 
     def _abandon(self) -> None:
         """Opening failed: still send the centre command (unless another master
@@ -185,7 +399,24 @@ class CanDevice(Device):
             except Exception:  # the bus may be the reason we are here
                 pass
         self._closed = True
+        self.stop_trace()
         self._close()
+
+    # the CAN trace -------------------------------------------------------------------
+    def start_trace(self, path) -> None:
+        """Record every frame sent and received from now on in a python-can log
+        (BLF for ``.blf``, ASC for ``.asc``), until close."""
+        self.stop_trace()
+        self.trace = can.Logger(str(path))
+        self.trace_path = str(path)
+
+    def stop_trace(self) -> None:
+        if self.trace is not None:
+            trace, self.trace = self.trace, None
+            try:
+                trace.stop()
+            except Exception:  # the trace is a record: losing its tail must not fail the run
+                pass
 
     def _close(self) -> None:
         if self._own_bus:
@@ -195,8 +426,18 @@ class CanDevice(Device):
                 pass
 
     def close(self) -> None:
+        if self._closed:
+            return
         try:
-            super().close()
+            try:
+                self.centre()
+                if self.layout.name == "canopen" and not self._yielded and self._failure is None:
+                    # the node's outputs go to their error value (centre) and its PDOs stop
+                    self._send(self.layout.nmt_frame(NMT_PRE_OPERATIONAL))
+            finally:
+                self._closed = True
+                self.stop_trace()
+                self._close()
         except DeviceError:
             if self._failure is None:  # a new failure while centring: report it
                 raise
@@ -212,6 +453,9 @@ class CanDevice(Device):
                 self._sent_count[old] -= 1
                 if not self._sent_count[old]:
                     del self._sent_count[old]
+        if self.trace is not None:
+            msg.timestamp = time.time()
+            self.trace.on_message_received(msg)
         try:
             # A send blocked longer than the node's command timeout is a failed bus:
             # by then the node has centred the valve by itself.
@@ -222,7 +466,10 @@ class CanDevice(Device):
 
     def _recv(self, timeout: float) -> can.Message | None:
         try:
-            return self._bus.recv(timeout)
+            msg = self._bus.recv(timeout)
+            if msg is not None and self.trace is not None:
+                self.trace.on_message_received(msg)
+            return msg
         except (can.CanError, OSError) as exc:
             self._failure = self._failure or f"CAN receive failed: {exc}"
             raise DeviceError(f"CAN bus {self.config.channel!r}: receive failed: {exc}") from None
@@ -246,7 +493,7 @@ class CanDevice(Device):
                 self._other_master()
             return
         got: Received | None = self.layout.classify(msg)
-        if got is None or got.kind in ("command", "sync", "start"):  # others' frames, or our own echoed back
+        if got is None or got.kind in MASTER_KINDS:  # others' frames, or our own echoed back
             self.stats["ignored"] += 1
             if got is None:
                 self.stats["foreign"] += 1
@@ -262,10 +509,19 @@ class CanDevice(Device):
             self.stats["malformed"] += 1
             return
         if got.kind == "heartbeat":
-            self.node_state = got.state
-            self._node_seen = time.monotonic()
+            self._heartbeat(got.state)
+            return
+        if got.kind == "sdo_response":
+            self._sdo_reply = got.data
+            return
+        if got.kind == "emcy":
+            self._emergency(got.data)
             return
         # sensors
+        arrival = self._arrival(msg)
+        sent = self._sync_sent.pop(got.counter, None) if got.counter else None
+        if sent is not None:
+            self._measured_delay(arrival - sent)
         if self.config.lockstep and self._have:
             if got.counter != self._counter(self._tick):
                 self.stats["stale"] += 1  # an answer to an earlier SYNC, arriving late
@@ -273,8 +529,45 @@ class CanDevice(Device):
             self._fresh_tick = self._tick
         self._values.update(got.values)
         self._have = True
-        self._last_fresh = self._arrival(msg)
+        self._last_fresh = arrival
         self.stats["sensor_frames"] += 1
+
+    def _heartbeat(self, state: int) -> None:
+        self.node_state = state
+        self._node_seen = time.monotonic()
+        if state == 0:
+            self._booted = True
+            if self._started:
+                self._fail("the node sent a boot-up frame during the run (it was reset: power, its watchdog, or another master)")
+        elif self._started and state != OPERATIONAL:
+            self._fail(f"the node left OPERATIONAL: its heartbeat says {NMT_STATES.get(state, str(state))}")
+
+    def _emergency(self, data: bytes) -> None:
+        from pservo.devices.can.node import emcy_text
+
+        if len(data) < 3:
+            return
+        code, register = int.from_bytes(data[:2], "little"), data[2]
+        self.emcy.append((time.monotonic(), code, register))
+        if code != 0 and self._booted:
+            self._fail(f"the node sent EMCY {code:#06x} ({emcy_text(code)}), error register {register:#04x}")
+
+    def _measured_delay(self, delay: float) -> None:
+        self.delay_s = delay
+        if not delay <= self.delay_max_s:
+            self.delay_max_s = delay
+        limit = self.config.max_delay_s
+        if limit is None:
+            return
+        # a dead time shows in every probe; one late frame of a busy host does not fail the run
+        self._late_probes = self._late_probes + 1 if delay > limit else 0
+        if self._late_probes >= _LATE_PROBES:
+            self._fail(f"command-to-sensor delay {delay * 1e3:.1f} ms ({_LATE_PROBES} measurements in a row) exceeds "
+                       f"the rig file's max_delay_s {limit * 1e3:g} ms")
+
+    def _fail(self, reason: str) -> None:
+        if self._failure is None:
+            self._failure = reason
 
     def _other_master(self) -> None:
         """A command or SYNC frame that is not one of ours: another client drives this rig."""
@@ -287,6 +580,10 @@ class CanDevice(Device):
             )
 
     def _check_bus(self) -> None:
+        if self._started and self._hb_timeout is not None and self._failure is None:
+            gap = time.monotonic() - self._node_seen
+            if gap > self._hb_timeout:
+                self._fail(f"heartbeat lost: none from the node for {gap:.2f} s (timeout {self._hb_timeout:g} s)")
         if self._failure is not None:
             raise DeviceError(f"CAN bus {self.config.channel!r}: {self._failure}")
 
@@ -336,7 +633,16 @@ class CanDevice(Device):
         self._send(self.layout.command_frame(valve_v, self._cmd_counter))
         if self.config.lockstep:
             self._tick += 1
-            self._send(self.layout.sync_frame(self._counter(self._tick)))
+            counter = self._counter(self._tick)
+            self._sync_sent[counter] = time.monotonic()
+            self._send(self.layout.sync_frame(counter))
+        elif self._started and self.layout.has_sync:
+            now = time.monotonic()
+            if now >= self._next_probe:  # a delay probe: the node's next sensor frame echoes this SYNC counter
+                self._next_probe = now + _PROBE_S
+                self._probe_counter = self._probe_counter % 255 + 1
+                self._sync_sent = {self._probe_counter: now}
+                self._send(self.layout.sync_frame(self._probe_counter))
 
     @property
     def lockstep_step_s(self) -> float | None:
@@ -353,6 +659,8 @@ class CanDevice(Device):
             **self.stats,
             "node_state": NMT_STATES.get(state, str(state)) if state is not None else None,
             "heartbeat_age_s": time.monotonic() - self._node_seen if math.isfinite(self._node_seen) else None,
+            "delay_max_ms": self.delay_max_s * 1e3 if math.isfinite(self.delay_max_s) else None,
+            "emcy": len(self.emcy),
         }
 
     def describe(self) -> dict:
@@ -365,6 +673,9 @@ class CanDevice(Device):
             "mode": c.mode,
             "sample_time_s": c.sample_time_s,
             **self.layout.describe(),
+            "node": dict(self.node_info),
+            "max_delay_s": c.max_delay_s,
+            "trace": self.trace_path,
             "valve": vars(self.valve),
             "rig": str(self.rig.path) if self.rig is not None and self.rig.path is not None else None,
         }

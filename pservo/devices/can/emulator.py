@@ -37,7 +37,14 @@ import numpy as np
 from pservo.devices.base import Device
 from pservo.devices.can.config import CanConfig, parse_can_section
 from pservo.devices.can.device import open_bus
-from pservo.devices.can.layout import OPERATIONAL, Layout, bus_off_frame, make_layout
+from pservo.devices.can.layout import (
+    MASTER_KINDS, NMT_PRE_OPERATIONAL, NMT_RESET_COMMUNICATION, NMT_RESET_NODE, NMT_START, NMT_STOP, NODE_KINDS,
+    OPERATIONAL, Layout, bus_off_frame, make_layout,
+)
+from pservo.devices.can.node import (
+    BOOT_UP, EMCY_ERROR_PASSIVE, EMCY_RPDO_TIMEOUT, EMCY_SENSOR, PRE_OPERATIONAL, REG_COMMUNICATION, REG_PROFILE,
+    STOPPED, CanopenNode,
+)
 from pservo.errors import BadInput
 
 _CATCH_UP_MAX = 100  # free mode: steps made at once when behind, before giving up on that time
@@ -45,20 +52,22 @@ _CATCH_UP_MAX = 100  # free mode: steps made at once when behind, before giving 
 
 @dataclass(frozen=True)
 class Faults:
-    """Faults the node injects. Times are plant time (s) from the start of the emulation."""
+    """Faults the node injects. Times are plant time (s) from the run's start: the
+    first NMT start or valve command the node receives (not the emulator's start)."""
 
     drop_fraction: float = 0.0  #: fraction of sensor frames not sent (0..1)
     delay_s: float = 0.0  #: every sensor frame sent this much later (s, wall clock)
     stuck_after_s: float | None = None  #: position frozen from this plant time on
     silence_after_s: float | None = None  #: no sensor frames from this plant time on
     bus_off_after_s: float | None = None  #: bus-off from this plant time on
+    sensor_fail_after_s: float | None = None  #: a detected sensor failure (EMCY 0x7300, no sensor frames) from then on
 
     def __post_init__(self):
         if not (isinstance(self.drop_fraction, (int, float)) and 0.0 <= self.drop_fraction <= 1.0):
             raise BadInput(f"emulator: drop fraction must be within 0..1, not {self.drop_fraction!r}")
         if not (isinstance(self.delay_s, (int, float)) and 0.0 <= self.delay_s <= 10.0):
             raise BadInput(f"emulator: delay must be within 0..10 s, not {self.delay_s!r}")
-        for name in ("stuck_after_s", "silence_after_s", "bus_off_after_s"):
+        for name in ("stuck_after_s", "silence_after_s", "bus_off_after_s", "sensor_fail_after_s"):
             value = getattr(self, name)
             if value is not None and not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise BadInput(f"emulator: {name} must be a time >= 0 s, not {value!r}")
@@ -97,7 +106,13 @@ class Emulator:
 
     ``bus``: an open python-can bus (kept open on stop), else the rig's interface
     is opened. Run it in a thread (:meth:`start`/:meth:`stop`, or as a context
-    manager) or in the caller's thread (:meth:`run`)."""
+    manager) or in the caller's thread (:meth:`run`).
+
+    The node behaves as a CiA 301 node (docs/can.md): it boots (boot-up frame,
+    PRE-OPERATIONAL) when it starts serving, sends PDOs only in OPERATIONAL,
+    honours NMT stop, pre-operational and both resets, serves SDO over the EDS's
+    object dictionary (layout ``canopen``) and sends EMCY on faults. The DBC
+    layout has the same NMT states through NODE_CTRL and NODE_STATUS."""
 
     def __init__(
         self,
@@ -114,7 +129,7 @@ class Emulator:
         self.rig = rig
         self.config = config if config is not None else parse_can_section(rig.raw, rig.path)
         self.layout: Layout = make_layout(self.config)
-        self._own_ids = self.layout.ids_of("sensors", "heartbeat")  # ours echoed back: dropped undecoded
+        self._own_ids = self.layout.ids_of(*NODE_KINDS)  # ours echoed back: dropped undecoded
         self.plant = plant if plant is not None else default_plant(rig, seed)
         if not self.plant.virtual_clock:
             raise BadInput("emulator: the plant must be a virtual-clock device (sim or model)")
@@ -131,14 +146,25 @@ class Emulator:
         self._seq = itertools.count()
         self._stuck_position: float | None = None
         self._bus_off = False
-        self._counter = 0  # free mode: rolling sample counter
+        self._sync_echo = 0  # free mode: the latest SYNC counter, echoed in the sensor frames
+        self._syncs_seen = 0  # SYNCs without a counter byte: the node counts them itself
         self._hb_counter = 0
+        self._fault_t0: float | None = None  # plant time of the run's start (NMT start or first command)
+        self._sensor_failed = False
+        self._ticks_since_report = 0
         self.error: BaseException | None = None  #: what stopped the thread, if anything did
         self.stats = {
             "syncs": 0, "commands": 0, "starts": 0, "sensor_frames": 0, "dropped": 0, "delayed": 0,
-            "heartbeats": 0, "command_timeouts": 0, "ignored": 0, "overruns": 0,
+            "heartbeats": 0, "command_timeouts": 0, "ignored": 0, "overruns": 0, "nmt": 0, "emcy": 0,
+            "sdo_requests": 0, "boot_ups": 0,
         }
+        self.node: CanopenNode | None = None  #: the CANopen protocol state (layout canopen)
+        self._dbc_state = BOOT_UP  # the DBC layout's NMT state
+        if self.layout.name == "canopen":
+            self.node = CanopenNode(self.layout.od, self.layout.node_id, self._send_raw,
+                                    on_state=self._state_changed, on_read=self._refresh_od, on_written=self._written)
         self.plant.command(self.rig.valve.centre_v)
+        self._booted = False
 
     # state seen from outside --------------------------------------------------
     @property
@@ -155,6 +181,15 @@ class Emulator:
     def bus_off(self) -> bool:
         return self._bus_off
 
+    @property
+    def state(self) -> int:
+        """The NMT state (0 boot-up, 4 stopped, 5 operational, 127 pre-operational)."""
+        return self.node.state if self.node is not None else self._dbc_state
+
+    @property
+    def operational(self) -> bool:
+        return self.state == OPERATIONAL
+
     def inject(self, **changes) -> Faults:
         """Change faults while running, e.g. ``inject(silence_after_s=0.0)``."""
         self.faults = replace(self.faults, **changes)
@@ -169,8 +204,9 @@ class Emulator:
         self._thread.start()
         return self
 
-    def stop(self, timeout_s: float = 2.0) -> None:
-        """Stop serving, join the thread, centre the plant's valve, release the bus."""
+    def stop(self, timeout_s: float = 15.0) -> None:
+        """Stop serving, join the thread, centre the plant's valve, release the bus.
+        (The first step of the sim plant may load its compiled kernel: seconds under load.)"""
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout_s)
@@ -194,34 +230,53 @@ class Emulator:
         except BaseException as exc:  # kept for the test or CLI that joins us
             self.error = exc
 
+    def power_on(self) -> None:
+        """Boot: every object at its default, the boot-up frame, PRE-OPERATIONAL."""
+        self._booted = True
+        if self.node is not None:
+            self.node.power_on()
+        else:
+            self._dbc_boot()
+
+    def _heartbeat_period(self) -> float | None:
+        if self.node is not None:
+            ms = self.node.get(0x1017, 0) if (0x1017, 0) in self.node.vars else round(self.config.heartbeat_period_s * 1e3)
+            return ms / 1000.0 if ms > 0 else None
+        return self.config.heartbeat_period_s
+
     def run(self, duration_s: float | None = None, stop: threading.Event | None = None) -> None:
         """Serve until :meth:`stop`, ``stop`` is set, or ``duration_s`` (wall clock) has passed."""
         begin = time.monotonic()
         end = begin + duration_s if duration_s is not None else math.inf
+        if not self._booted:
+            self.power_on()
         next_tick = begin + self._ts
         next_heartbeat = begin
         while not self._stop.is_set() and not (stop is not None and stop.is_set()):
             now = time.monotonic()
             if now >= end:
                 return
-            if now >= next_heartbeat:
+            period = self._heartbeat_period()
+            if period is not None and now >= next_heartbeat:
                 self._heartbeat()
-                next_heartbeat += self.config.heartbeat_period_s
+                next_heartbeat += period
                 if next_heartbeat < now:
-                    next_heartbeat = now + self.config.heartbeat_period_s
+                    next_heartbeat = now + period
+            elif period is None:
+                next_heartbeat = now + 0.05
             self._watch_commands(now)
             self._send_due(now)
             if not self.config.lockstep and now >= next_tick:
                 steps = 0
                 while now >= next_tick and steps < _CATCH_UP_MAX:
-                    self._step_and_report(self._next_counter())
+                    self._free_tick()
                     next_tick += self._ts
                     steps += 1
                 if now >= next_tick:  # too far behind: drop that time rather than spiral
                     self.stats["overruns"] += 1
                     next_tick = now + self._ts
             wake = min(end, next_heartbeat)
-            if self.valve_v != self.rig.valve.centre_v:  # the command timeout may come due
+            if self.operational and self.valve_v != self._error_value():  # the command timeout may come due
                 wake = min(wake, self._last_command + self.config.command_timeout_s)
             if not self.config.lockstep:
                 wake = min(wake, next_tick)
@@ -237,6 +292,102 @@ class Emulator:
             if msg is not None:
                 self._handle(msg)
 
+    # NMT ----------------------------------------------------------------------------
+    def _dbc_boot(self) -> None:
+        self._dbc_enter(BOOT_UP)
+        self.stats["boot_ups"] += 1
+        msg = self.layout.heartbeat_frame(BOOT_UP, 0)
+        if msg is not None:
+            self._send(msg)
+        self._dbc_enter(PRE_OPERATIONAL)
+
+    def _dbc_enter(self, state: int) -> None:
+        old, self._dbc_state = self._dbc_state, state
+        if old != state:
+            self._state_changed(old, state)
+
+    def _nmt(self, command: int) -> None:
+        self.stats["nmt"] += 1
+        if self.node is not None:
+            if command in (NMT_RESET_NODE, NMT_RESET_COMMUNICATION):
+                self.stats["boot_ups"] += 1
+            self.node.nmt(command)
+        elif command == NMT_START:
+            self._dbc_enter(OPERATIONAL)
+        elif command == NMT_STOP:
+            self._dbc_enter(STOPPED)
+        elif command == NMT_PRE_OPERATIONAL:
+            self._dbc_enter(PRE_OPERATIONAL)
+        elif command in (NMT_RESET_NODE, NMT_RESET_COMMUNICATION):
+            self._dbc_boot()
+        if command == NMT_START and self.operational:
+            self.stats["starts"] += 1
+            self._run_starts()
+            self._report(0)  # the answer to the start request: the sample now, counter 0
+
+    def _state_changed(self, old: int, new: int) -> None:
+        if new == OPERATIONAL and self.node is not None:
+            self._apply_mapping()
+        if old == OPERATIONAL and new != OPERATIONAL:
+            # CiA 401: leaving OPERATIONAL is a communication fault for the outputs
+            self._to_error_value()
+        if new in (BOOT_UP, PRE_OPERATIONAL, STOPPED):
+            self._last_command = -math.inf
+        if new == BOOT_UP:
+            self._latched_v = self._error_value()
+            self.plant.command(self._latched_v)
+
+    def _apply_mapping(self) -> None:
+        """At NMT start: the PDOs as the master left the node's mapping parameters."""
+        node, lay = self.node, self.layout
+        for which in ("rpdo", "tpdo"):
+            pdo = getattr(lay, which)
+            try:
+                lay.remap(which, node.pdo_entries(pdo.mapping), node.get(pdo.comm, 1))
+            except BadInput:
+                pass  # the node still runs; pservo's frames are then not in its PDOs
+        self._own_ids = lay.ids_of(*NODE_KINDS)
+
+    def _run_starts(self) -> None:
+        """The run's clock for the faults starts at the first NMT start or command."""
+        if self._fault_t0 is None:
+            self._fault_t0 = self.plant.read().t
+
+    def _error_value(self) -> float:
+        """The output on a communication fault (0x6443/0x6444; centre for the DBC node)."""
+        centre = self.rig.valve.centre_v
+        node = self.node
+        if node is None or (0x6443, 1) not in node.vars:
+            return centre
+        if node.get(0x6443, 1) == 0:
+            return self.valve_v  # error mode 0: keep the output
+        return self.layout.signals["valve"].scaling.to_physical(node.get(0x6444, 1))
+
+    def _to_error_value(self) -> None:
+        value = self._error_value()
+        self._latched_v = value
+        self.plant.command(value)
+
+    # SDO hooks --------------------------------------------------------------------
+    def _refresh_od(self, index: int, sub: int) -> None:
+        """Before an SDO upload: 0x6401 and 0x6411 as the I/O stands now."""
+        node = self.node
+        if index == 0x6401 and sub > 0:
+            sample = self.plant.read()
+            values = {"position": sample.position, "p1": sample.p1, "p2": sample.p2}
+            for q, spec in self.layout.signals.items():
+                if q in values and spec.index == 0x6401 and spec.subindex == sub and math.isfinite(values[q]):
+                    var = node.vars[(0x6401, sub)]
+                    lo, hi = -(2 ** (len(var) - 1)), 2 ** (len(var) - 1) - 1
+                    node.set(0x6401, sub, min(hi, max(lo, round(spec.scaling.to_node(values[q])))))
+        elif index == 0x6411 and sub == 1:
+            raw = round(self.layout.signals["valve"].scaling.to_node(self.valve_v))
+            node.set(0x6411, 1, min(32767, max(-32768, raw)))
+
+    def _written(self, index: int, sub: int) -> None:
+        if index == 0x6411 and sub == self.layout.signals["valve"].subindex and self.operational:
+            self._accept_command(self.layout.signals["valve"].scaling.to_physical(self.node.get(index, sub)))
+
     # node behaviour -------------------------------------------------------------
     def _handle(self, msg: can.Message) -> None:
         if self._bus_off:
@@ -245,40 +396,105 @@ class Emulator:
             self.stats["ignored"] += 1
             return
         got = self.layout.classify(msg)
-        if got is None or got.kind not in ("command", "sync", "start"):
+        if got is None or got.kind not in MASTER_KINDS:
             self.stats["ignored"] += 1  # our own frames echoed back, or other nodes'
             return
-        if got.kind == "command":
+        if got.kind == "start":
+            self._nmt(got.counter)
+        elif got.kind == "sdo_request":
+            self.stats["sdo_requests"] += 1
+            self.node.handle_sdo_frame(got.data)
+        elif got.kind == "command":
+            if not self.operational:
+                self.stats["ignored"] += 1  # PDOs only in OPERATIONAL
+                return
             self.stats["commands"] += 1
-            self._last_command = time.monotonic()
-            self._latched_v = got.valve_v
-            if not self.config.lockstep:
-                self.plant.command(got.valve_v)
+            self._accept_command(got.valve_v)
         elif got.kind == "sync":
             self.stats["syncs"] += 1
+            counter = got.counter if msg.dlc else self._sync_count()
             if self.config.lockstep:
-                self._step_and_report(got.counter)
-        else:
-            self.stats["starts"] += 1
-            self._report(0)
+                self.plant.command(self._latched_v)
+                self.plant.advance(self._ts)
+                if self.operational and self._tpdo_synchronous():
+                    self._report(counter)
+            else:
+                self._sync_echo = counter
+                if self._rpdo_synchronous():
+                    self.plant.command(self._latched_v)
+                if self.operational and self._tpdo_synchronous():
+                    self._report(counter)
 
-    def _step_and_report(self, counter: int) -> None:
-        if self.config.lockstep:
-            self.plant.command(self._latched_v)
+    def _sync_count(self) -> int:
+        self._syncs_seen = self._syncs_seen % 255 + 1
+        return self._syncs_seen
+
+    def _transmission_type(self, which: str) -> int | None:
+        if self.node is None:
+            return None
+        comm = getattr(self.layout, which).comm
+        return self.node.get(comm, 2) if (comm, 2) in self.node.vars else None
+
+    def _tpdo_synchronous(self) -> bool:
+        """CANopen: TPDO on SYNC for transmission types 0..240; the DBC node per its mode."""
+        kind = self._transmission_type("tpdo")
+        return self.config.lockstep if kind is None else kind <= 240
+
+    def _rpdo_synchronous(self) -> bool:
+        kind = self._transmission_type("rpdo")
+        return self.config.lockstep if kind is None else kind <= 240
+
+    def _tpdo_event_ticks(self) -> int | None:
+        """Free mode: a TPDO every this many ticks, or None (not event-driven)."""
+        if self.node is None:
+            return 1
+        kind = self._transmission_type("tpdo")
+        if kind is not None and kind <= 240:
+            return None
+        if (0x6423, 0) in self.node.vars and not self.node.get(0x6423, 0):
+            return None  # analogue input interrupts (event-driven transmission) disabled
+        comm = self.layout.tpdo.comm
+        timer_ms = self.node.get(comm, 5) if (comm, 5) in self.node.vars else round(self._ts * 1e3)
+        if timer_ms <= 0:
+            return None
+        return max(1, round(timer_ms * 1e-3 / self._ts))
+
+    def _accept_command(self, valve_v: float) -> None:
+        self._run_starts()
+        self._last_command = time.monotonic()
+        self._latched_v = valve_v
+        if self.node is not None and EMCY_RPDO_TIMEOUT in self.node.active_errors:
+            self.node.clear_error(EMCY_RPDO_TIMEOUT)
+        if not (self._rpdo_synchronous()):
+            self.plant.command(valve_v)
+
+    def _free_tick(self) -> None:
         self.plant.advance(self._ts)
-        self._report(counter)
+        if not self.operational:
+            return
+        every = self._tpdo_event_ticks()
+        if every is None:
+            return
+        self._ticks_since_report += 1
+        if self._ticks_since_report >= every:
+            self._ticks_since_report = 0
+            self._report(self._sync_echo)
 
-    def _next_counter(self) -> int:
-        self._counter = (self._counter + 1) & 0xFF
-        return self._counter
+    def _fault_time(self, t: float) -> float:
+        return -math.inf if self._fault_t0 is None else t - self._fault_t0
 
     def _report(self, counter: int) -> None:
         """Send the current sample as a sensor frame, through the faults."""
         sample = self.plant.read()
         f = self.faults
-        t = sample.t
+        t = self._fault_time(sample.t)
         if f.bus_off_after_s is not None and t >= f.bus_off_after_s:
             self._go_bus_off()
+            return
+        if f.sensor_fail_after_s is not None and t >= f.sensor_fail_after_s:
+            if not self._sensor_failed:
+                self._sensor_failed = True
+                self._emcy(EMCY_SENSOR, REG_PROFILE, b"\x01")
             return
         if f.silence_after_s is not None and t >= f.silence_after_s:
             return
@@ -298,10 +514,16 @@ class Emulator:
         self._send(msg)
         self.stats["sensor_frames"] += 1
 
+    def _emcy(self, code: int, register: int, info: bytes = b"") -> None:
+        if self.node is not None:
+            before = self.node.stats["emcy"]
+            self.node.raise_error(code, register, info)
+            self.stats["emcy"] += self.node.stats["emcy"] - before
+
     def _send_due(self, now: float) -> None:
         while self._pending and self._pending[0][0] <= now:
             _, _, msg = heapq.heappop(self._pending)
-            if not self._bus_off:
+            if not self._bus_off and self.operational:
                 self._send(msg)
                 self.stats["sensor_frames"] += 1
 
@@ -309,24 +531,34 @@ class Emulator:
         if self._bus_off:
             return
         self._hb_counter = (self._hb_counter + 1) & 0xFF
-        msg = self.layout.heartbeat_frame(OPERATIONAL, self._hb_counter)
+        msg = self.layout.heartbeat_frame(self.state, self._hb_counter)
         if msg is not None:
             self._send(msg)
             self.stats["heartbeats"] += 1
 
     def _watch_commands(self, now: float) -> None:
-        """Centre the valve when commands stopped arriving (a lost master)."""
-        centre = self.rig.valve.centre_v
-        if now - self._last_command > self.config.command_timeout_s and (self.valve_v != centre or self._latched_v != centre):
-            self.plant.command(centre)
-            self._latched_v = centre
-            self.stats["command_timeouts"] += 1
+        """Go to the error value (centre) when commands stopped arriving (a lost master): EMCY RPDO timeout."""
+        if not self.operational or not math.isfinite(self._last_command):
+            return
+        if now - self._last_command > self.config.command_timeout_s:
+            value = self._error_value()
+            if self.valve_v != value or self._latched_v != value:
+                self.plant.command(value)
+                self._latched_v = value
+                self.stats["command_timeouts"] += 1
+                self._emcy(EMCY_RPDO_TIMEOUT, REG_COMMUNICATION)
+            self._last_command = -math.inf  # one timeout per silence
 
     def _go_bus_off(self) -> None:
         if not self._bus_off:
+            self._emcy(EMCY_ERROR_PASSIVE, REG_COMMUNICATION)  # the node's last words before bus-off
             self._send(bus_off_frame())
             self._bus_off = True
             self._pending.clear()
+
+    def _send_raw(self, arbitration_id: int, data: bytes) -> None:
+        if not self._bus_off:
+            self._send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False))
 
     def _send(self, msg: can.Message) -> None:
         try:

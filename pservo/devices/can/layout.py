@@ -35,6 +35,11 @@ from pservo.errors import BadInput
 
 NMT_STATES = {0: "boot-up", 4: "stopped", 5: "operational", 127: "pre-operational"}
 OPERATIONAL = 5
+#: NMT command specifiers (CiA 301), also the DBC layout's NODE_CTRL commands
+NMT_START, NMT_STOP, NMT_PRE_OPERATIONAL, NMT_RESET_NODE, NMT_RESET_COMMUNICATION = 0x01, 0x02, 0x80, 0x81, 0x82
+#: frame kinds a master sends, and the ones a node sends
+MASTER_KINDS = ("command", "sync", "start", "sdo_request")
+NODE_KINDS = ("sensors", "heartbeat", "emcy", "sdo_response")
 
 #: SocketCAN error-frame class bit for bus-off (linux/can/error.h, CAN_ERR_BUSOFF).
 CAN_ERR_BUSOFF = 0x00000040
@@ -42,13 +47,16 @@ CAN_ERR_BUSOFF = 0x00000040
 
 @dataclass(frozen=True)
 class Received:
-    """A classified frame. ``kind``: command, sync, start, sensors, heartbeat, bus_off, error."""
+    """A classified frame. ``kind``: command, sync, start (an NMT command: ``counter``
+    is its specifier), sensors, heartbeat (``state`` 0 is a boot-up), emcy and
+    sdo_request/sdo_response (``data`` the 8 bytes), bus_off, error, malformed."""
 
     kind: str
     counter: int = 0
     valve_v: float = math.nan  #: command: valve (V)
     values: dict | None = None  #: sensors: physical values (m, Pa)
     state: int = -1  #: heartbeat: NMT state
+    data: bytes = b""  #: emcy, sdo_*: the frame's bytes
 
 
 def bus_off_frame() -> can.Message:
@@ -105,7 +113,11 @@ class Layout(ABC):
         return self._message(self._sync_id(), self._encode_sync(counter & 0xFF))
 
     def start_frame(self) -> can.Message:
-        return self._message(self._start_id(), self._encode_start())
+        return self.nmt_frame(NMT_START)
+
+    def nmt_frame(self, command: int) -> can.Message:
+        """An NMT command (start, stop, pre-operational, resets) to this node."""
+        return self._message(self._start_id(), self._encode_nmt(command))
 
     # node -> master ----------------------------------------------------------
     def sensor_frame(self, values: dict, counter: int = 0) -> can.Message:
@@ -142,7 +154,10 @@ class Layout(ABC):
             if kind == "sync":
                 return Received(kind, counter=self._decode_sync(data))
             if kind == "start":
-                return Received(kind) if self._decode_start(data) else None
+                command = self._decode_nmt(data)
+                return None if command is None else Received(kind, counter=command)
+            if kind in ("emcy", "sdo_request", "sdo_response"):
+                return Received(kind, data=data)
             if kind == "heartbeat":
                 state, counter = self._decode_heartbeat(data)
                 return Received(kind, counter=counter, state=state)
@@ -189,11 +204,12 @@ class Layout(ABC):
     def _decode_sync(self, data: bytes) -> int:
         return data[0] if data else 0
 
-    def _encode_start(self) -> bytes:
+    def _encode_nmt(self, command: int) -> bytes:
         raise NotImplementedError
 
-    def _decode_start(self, data: bytes) -> bool:
-        return False
+    def _decode_nmt(self, data: bytes) -> int | None:
+        """The NMT command a frame carries if it is addressed to this node, else None."""
+        return None
 
     def _encode_heartbeat(self, state: int, counter: int) -> bytes:
         raise NotImplementedError
