@@ -509,7 +509,7 @@ class CanDevice(Device):
             self.stats["malformed"] += 1
             return
         if got.kind == "heartbeat":
-            self._heartbeat(got.state)
+            self._heartbeat(got.state, self._arrival(msg))
             return
         if got.kind == "sdo_response":
             self._sdo_reply = got.data
@@ -532,9 +532,9 @@ class CanDevice(Device):
         self._last_fresh = arrival
         self.stats["sensor_frames"] += 1
 
-    def _heartbeat(self, state: int) -> None:
+    def _heartbeat(self, state: int, arrival: float) -> None:
         self.node_state = state
-        self._node_seen = time.monotonic()
+        self._node_seen = max(self._node_seen, arrival)
         if state == 0:
             self._booted = True
             if self._started:
@@ -579,11 +579,14 @@ class CanDevice(Device):
                 "this one did not send): only one pservo may drive a rig"
             )
 
-    def _check_bus(self) -> None:
+    def _check_heartbeat(self) -> None:
+        """After the bus was drained: the latest heartbeat's arrival no older than the timeout."""
         if self._started and self._hb_timeout is not None and self._failure is None:
             gap = time.monotonic() - self._node_seen
             if gap > self._hb_timeout:
                 self._fail(f"heartbeat lost: none from the node for {gap:.2f} s (timeout {self._hb_timeout:g} s)")
+
+    def _check_bus(self) -> None:
         if self._failure is not None:
             raise DeviceError(f"CAN bus {self.config.channel!r}: {self._failure}")
 
@@ -604,10 +607,12 @@ class CanDevice(Device):
                 self._take(self._recv(remaining))
                 self._check_bus()
             self._drain()
+            self._check_heartbeat()
             age = (self._tick - self._fresh_tick) * self._ts
             t = self._tick * self._ts
         else:
             self._drain()
+            self._check_heartbeat()
             now = time.monotonic()
             age = now - self._last_fresh
             t = now - self._t0
@@ -641,7 +646,9 @@ class CanDevice(Device):
             if now >= self._next_probe:  # a delay probe: the node's next sensor frame echoes this SYNC counter
                 self._next_probe = now + _PROBE_S
                 self._probe_counter = self._probe_counter % 255 + 1
-                self._sync_sent = {self._probe_counter: now}
+                if len(self._sync_sent) > 32:  # answers lost: forget the oldest probes
+                    self._sync_sent = {k: v for k, v in self._sync_sent.items() if now - v < 2.0}
+                self._sync_sent[self._probe_counter] = now
                 self._send(self.layout.sync_frame(self._probe_counter))
 
     @property
