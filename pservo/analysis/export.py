@@ -210,6 +210,12 @@ def export_files(run_path, fmt: str, out_path=None):
                 savemat(fh, data, oned_as="column")
 
         _write(out, write_mat)
+    trace = record.attrs.get("can_trace")  # a CAN run's bus trace (BLF): exported beside the data
+    if trace and (run_path.parent / trace).is_file():
+        source, target = run_path.parent / trace, out.with_suffix(Path(trace).suffix)
+        if target.resolve() != source.resolve():
+            _write(target, lambda p: p.write_bytes(source.read_bytes()))
+        targets.append(target)
     return targets, record
 
 

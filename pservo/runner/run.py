@@ -153,11 +153,15 @@ def execute_plan(
                 command_line=command_line,
                 attrs={**full.attrs, "ts": full.ts},
             )
+            if hasattr(dev, "start_trace"):  # CAN: the raw bus, beside the run file and named in it
+                runfile.set_attrs(can_trace=dev.start_trace(runfile.path).name)
             monitor = SafetyMonitor(rig.limits, dev.valve.centre_v, full.ts)
             paced = realtime or not dev.virtual_clock
             outcome = run_loop(full, dev, control, runfile, monitor, stop, paced=paced, progress=progress, finish=finish)
             stop.done = True
         finally:
+            if hasattr(dev, "stop_trace"):
+                dev.stop_trace()
             if owned:
                 dev.close()
     summary = {

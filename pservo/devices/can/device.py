@@ -403,12 +403,17 @@ class CanDevice(Device):
         self._close()
 
     # the CAN trace -------------------------------------------------------------------
-    def start_trace(self, path) -> None:
+    def start_trace(self, run_path, suffix: str = ".blf"):
         """Record every frame sent and received from now on in a python-can log
-        (BLF for ``.blf``, ASC for ``.asc``), until close."""
+        beside ``run_path`` (BLF for ``.blf``, ASC for ``.asc``), until
+        :meth:`stop_trace` or close. Returns the trace's path."""
+        from pathlib import Path
+
         self.stop_trace()
+        path = Path(run_path).with_suffix(suffix)
         self.trace = can.Logger(str(path))
         self.trace_path = str(path)
+        return path
 
     def stop_trace(self) -> None:
         if self.trace is not None:
