@@ -81,6 +81,10 @@ def emulate(app: AppContext, rig_path, duration, mode, interface, channel, drop,
     faults = Faults(drop_fraction=drop, delay_s=delay, stuck_after_s=stuck_after, silence_after_s=silence_after,
                     bus_off_after_s=bus_off_after, sensor_fail_after_s=sensor_fail_after)
     emulator = Emulator(rig, faults=faults, seed=app.seed)
+    # the sim's compiled kernel loaded now (seconds on a busy host), not at the first step a master waits for
+    from pservo.devices.can.emulator import default_plant
+
+    default_plant(rig, app.seed).advance(emulator.config.sample_time_s)
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
