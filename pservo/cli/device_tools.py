@@ -1,4 +1,5 @@
-"""Device tools: ``pservo check`` (read the sensors, move nothing) and
+"""Device tools: ``pservo check`` (read the sensors, move nothing),
+``pservo calibrate`` (valve null, sensor offset and scale, usable stroke) and
 ``pservo emulate`` (serve the simulated rig on a CAN bus, with faults)."""
 
 from __future__ import annotations
@@ -30,8 +31,16 @@ def check(app: AppContext, duration: float, fmt: str) -> None:
     from pservo.devices import open_device
     from pservo.devices.check import check_device
 
+    from pservo.runner.calibrate import needs_calibration
+
     with open_device(app.device, app.rig, app.seed, app.realtime) as device:
         app.err.print(f"checking {plain(app.device)} for {duration:g} s (valve held at centre)")
+        rig = getattr(device, "rig", None)
+        why = needs_calibration(rig) if rig is not None else None
+        if why:
+            app.err.print(
+                f"pservo: warning: rig file {plain(rig.path)}: {why}; a valve null 0.1 V off makes a 4 V/m loop "
+                "sit 25 mm off its reference: run `pservo calibrate -o NEW-RIG.toml` first", markup=False)
         report = check_device(device, duration_s=duration)
     if fmt == "json":
         app.out.print_json(json.dumps(report.as_dict(), default=str))
@@ -58,6 +67,74 @@ def check(app: AppContext, duration: float, fmt: str) -> None:
     app.out.print(table)
 
 
+@click.command("calibrate")
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), required=True, help="The calibrated rig file to write.")
+@click.option("--overwrite", is_flag=True, help="Replace OUTPUT if it exists (also when it is the input rig file).")
+@click.option("--figure", type=click.Path(dir_okay=False, path_type=Path), help="The figure (default: OUTPUT's name with -calibration.png).")
+@click.option("--format", "fmt", type=click.Choice(["table", "json"]), default="table", show_default=True)
+@click.pass_obj
+def calibrate_cmd(app: AppContext, output: Path, overwrite: bool, figure, fmt: str) -> None:
+    """Find the valve's null and the position sensor's offset and scale on the
+    device (--device, --rig) by slow moves, up to both end stops; write them into
+    a new rig file (-o), print them with their uncertainties, draw a figure.
+
+    \b
+    The moves leave the soft limits on purpose (to the end stops), slowly;
+    keep clear of the rig. The stroke comes from the rig file's
+    [cylinder] stroke_m (the cylinder's data sheet)."""
+    from pservo.analysis.calibration import calibration_figure
+    from pservo.devices import open_device
+    from pservo.errors import BadInput
+    from pservo.runner.calibrate import calibrate, calibrated_rig, stroke_of
+    from pservo.store.modelfile import write_toml
+    from pservo.store.rigfile import resolve_rig
+
+    kind = "model" if app.device.strip().startswith("model:") else app.device.strip()
+    rig = resolve_rig(app.rig, kind if kind in ("sim", "model", "can") else "sim")
+    if output.exists() and not overwrite:
+        same = rig.path is not None and output.resolve() == Path(rig.path).resolve()
+        raise BadInput(f"{output} {'is the input rig file' if same else 'exists'}: give another -o, or --overwrite")
+    if not output.parent.is_dir():
+        raise BadInput(f"cannot write {output}: no folder {output.parent}")
+    stroke_of(rig)  # before anything moves
+    figure = figure or output.with_name(output.stem + "-calibration.png")
+    with open_device(app.device, app.rig, app.seed, app.realtime) as device:
+        app.err.print(f"calibrating {plain(app.device)}: valve null, then both end stops (the piston will move to them)")
+        result = calibrate(device, getattr(device, "rig", None) or rig)
+    raw = calibrated_rig(rig, result, str(rig.path))
+    _paths_relative_to(raw, rig, output)
+    write_toml(output, raw, "the rig file")
+    calibration_figure(result.trace, result, figure)
+    if fmt == "json":
+        app.out.print_json(json.dumps({"rig": str(output), "figure": str(figure), "calibration": raw["calibration"]}))
+        return
+    table = Table(title=f"pservo calibrate: {plain(rig.name)}", show_header=True)
+    for name, justify in (("quantity", "left"), ("value", "right"), ("u (k=1)", "right"), ("unit", "left")):
+        table.add_column(name, justify=justify)
+    for row in result.rows():
+        table.add_row(*row)
+    app.out.print(table)
+    app.out.print(str(output))
+    app.out.print(str(figure))
+
+
+def _paths_relative_to(raw: dict, rig, output: Path) -> None:
+    """A CAN rig's DBC/EDS paths, written relative to the new rig file's folder."""
+    import os
+
+    can = raw.get("can")
+    if not isinstance(can, dict) or rig.path is None:
+        return
+    for table, key in (("dbc", "file"), ("canopen", "eds")):
+        entry = can.get(table)
+        if isinstance(entry, dict) and isinstance(entry.get(key), str):
+            source = (Path(rig.path).parent / entry[key]).resolve()
+            try:
+                entry[key] = Path(os.path.relpath(source, output.resolve().parent)).as_posix()
+            except ValueError:  # another drive
+                entry[key] = str(source)
+
+
 @click.command("emulate")
 @click.option("--rig", "rig_path", type=click.Path(dir_okay=False, path_type=Path), help="CAN rig file (default: the global --rig, else the shipped DBC rig).")
 @click.option("--duration", type=click.FloatRange(min=0.0, min_open=True), help="Stop after this many seconds (default: until Ctrl-C/SIGTERM).")
@@ -81,10 +158,6 @@ def emulate(app: AppContext, rig_path, duration, mode, interface, channel, drop,
     faults = Faults(drop_fraction=drop, delay_s=delay, stuck_after_s=stuck_after, silence_after_s=silence_after,
                     bus_off_after_s=bus_off_after, sensor_fail_after_s=sensor_fail_after)
     emulator = Emulator(rig, faults=faults, seed=app.seed)
-    # the sim's compiled kernel loaded now (seconds on a busy host), not at the first step a master waits for
-    from pservo.devices.can.emulator import default_plant
-
-    default_plant(rig, app.seed).advance(emulator.config.sample_time_s)
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
@@ -99,4 +172,4 @@ def emulate(app: AppContext, rig_path, duration, mode, interface, channel, drop,
     app.err.print("emulator stopped, valve centred: " + plain(", ".join(f"{k} {v}" for k, v in emulator.stats.items())))
 
 
-COMMANDS: list = [check, emulate]
+COMMANDS: list = [check, calibrate_cmd, emulate]

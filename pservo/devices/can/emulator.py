@@ -130,7 +130,12 @@ class Emulator:
         self.config = config if config is not None else parse_can_section(rig.raw, rig.path)
         self.layout: Layout = make_layout(self.config)
         self._own_ids = self.layout.ids_of(*NODE_KINDS)  # ours echoed back: dropped undecoded
-        self.plant = plant if plant is not None else default_plant(rig, seed)
+        if plant is None:
+            plant = default_plant(rig, seed)
+            # its compiled kernel loaded now (seconds on a busy host), not at the first SYNC a master waits on:
+            # a node frozen that long would miss its heartbeats
+            default_plant(rig, seed).advance(self.config.sample_time_s)
+        self.plant = plant
         if not self.plant.virtual_clock:
             raise BadInput("emulator: the plant must be a virtual-clock device (sim or model)")
         self.faults = faults or Faults()
@@ -264,7 +269,6 @@ class Emulator:
                     next_heartbeat = now + period
             elif period is None:
                 next_heartbeat = now + 0.05
-            self._watch_commands(now)
             self._send_due(now)
             if not self.config.lockstep and now >= next_tick:
                 steps = 0
@@ -285,12 +289,14 @@ class Emulator:
             timeout = min(0.05, max(0.0, wake - time.monotonic()))
             try:
                 msg = self._bus.recv(timeout)
+                while msg is not None:  # every frame that has arrived, before judging the master silent
+                    self._handle(msg)
+                    msg = self._bus.recv(0.0)
             except (can.CanError, OSError):
                 if self._stop.is_set():
                     return
                 raise
-            if msg is not None:
-                self._handle(msg)
+            self._watch_commands(time.monotonic())
 
     # NMT ----------------------------------------------------------------------------
     def _dbc_boot(self) -> None:

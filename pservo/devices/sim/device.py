@@ -16,6 +16,27 @@ from pservo.errors import BadInput
 _NOISE_BLOCK = 4096  # normal deviates drawn at once (a scalar draw per sample costs more than the physics)
 
 
+def sensor_correction(rig) -> tuple[float, float]:
+    """The rig file's ``[sensor]`` position correction: (offset_m, gain) with
+    position = (reading - offset_m) / gain; (0, 1) without one."""
+    if rig is None:
+        return 0.0, 1.0
+    section = rig.section("sensor")
+    where = f"rig file {rig.path} [sensor]"
+    unknown = set(section) - {"position_offset_m", "position_gain"}
+    if unknown:
+        raise BadInput(f"{where}: unknown key(s) {', '.join(sorted(unknown))}")
+    values = []
+    for key, default in (("position_offset_m", 0.0), ("position_gain", 1.0)):
+        value = section.get(key, default)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise BadInput(f"{where}: {key} must be a number, not {value!r}")
+        values.append(float(value))
+    if values[1] <= 0:
+        raise BadInput(f"{where}: position_gain must be positive, not {values[1]!r}")
+    return values[0], values[1]
+
+
 class SimDevice(Device):
     """The simulated rig: valve, chambers, piston with stick-slip, sensor.
 
@@ -69,6 +90,10 @@ class SimDevice(Device):
         self._noise_i = 0
         self._pacer = WallClockPacer() if realtime else None
         self._quantum = self.params.sensor_quantum_m
+        # the sensor reads offset + gain * x ([sim] sensor_offset_m, sensor_gain: the truth, hidden);
+        # the rig file's [sensor] correction (from `pservo calibrate`) maps a reading back to metres
+        self._s_off, self._s_gain = self.params.sensor_offset_m, self.params.sensor_gain
+        self._c_off, self._c_gain = sensor_correction(rig)
         self._dt_s = None
         self._nsub, self._h = 0, 0.0
         # device time = _t_base + _ticks * _dt_s: exact multiples of the sample
@@ -130,8 +155,12 @@ class SimDevice(Device):
             i = 0
         self._noise_i = i + 1
         y = self._x + self._noise[i]
+        if self._s_gain != 1.0 or self._s_off != 0.0:
+            y = self._s_off + self._s_gain * y
         q = self._quantum
         self._y = q * round(y / q) if q > 0.0 else float(y)
+        if self._c_gain != 1.0 or self._c_off != 0.0:
+            self._y = (self._y - self._c_off) / self._c_gain
         self._sample = None
 
     def describe(self) -> dict:

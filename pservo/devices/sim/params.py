@@ -64,6 +64,8 @@ class SimParams:
     # sensor
     sensor_quantum_m: float = 10e-6  #: q, position resolution (m)
     sensor_noise_m: float = 3e-6  #: standard deviation of the position noise (m)
+    sensor_offset_m: float = 0.0  #: the sensor reads offset + gain * x (m): hidden, found by ``pservo calibrate``
+    sensor_gain: float = 1.0  #: (-)
     # numerics
     substep_s: float = 1e-4  #: longest explicit sub-step (s); 0.1 ms is the reference accuracy
 
@@ -103,7 +105,7 @@ _POSITIVE = {
     "dead_volume_m3", "mass_kg", "valve_span_v", "spool_frequency_hz", "spool_damping", "cmax_m3_s_pa",
     "rho0_kg_m3", "t0_k", "alpha_in", "alpha_out", "alpha_work", "stribeck_velocity_m_s",
     "stick_velocity_m_s", "cold_distance_m", "idle_time_constant_s", "dwell_time_s",
-    "stop_stick_velocity_m_s", "substep_s",
+    "stop_stick_velocity_m_s", "substep_s", "sensor_gain",
 }  # fmt: skip
 
 
@@ -116,7 +118,7 @@ def _check(p: SimParams, where: str) -> SimParams:
             raise BadInput(f"{where}: {f.name} must be finite, not {value!r}")
         if f.name in _POSITIVE and value <= 0:
             raise BadInput(f"{where}: {f.name} must be positive, not {value!r}")
-        if f.name not in _POSITIVE and f.name != "load_force_n" and value < 0:
+        if f.name not in _POSITIVE and f.name not in ("load_force_n", "sensor_offset_m") and value < 0:
             raise BadInput(f"{where}: {f.name} must not be negative, not {value!r}")
     if not 0 < p.critical_ratio < p.laminar_ratio < 1:
         raise BadInput(f"{where}: need 0 < critical_ratio < laminar_ratio < 1")
