@@ -24,7 +24,7 @@ import canopen
 from canopen.objectdictionary import ODArray, ODRecord, ODVariable
 
 from pservo.devices.can.config import CanConfig
-from pservo.devices.can.layout import Layout
+from pservo.devices.can.layout import Layout, Packed
 from pservo.errors import BadInput
 
 NMT_START = 0x01
@@ -179,6 +179,7 @@ class Cia401Layout(Layout):
         self._counter_key = (counter, 0) if self.tpdo.position(counter, 0) is not None else None
         if config.lockstep and self._counter_key is None:
             raise BadInput(f"{here}: lockstep needs the sample counter object {counter:#06x} mapped in the TPDO")
+        self._build_packed()
         self._register(self.rpdo.cob_id, "command")
         self._register(self.tpdo.cob_id, "sensors")
         self._register(self.sync_id, "sync")
@@ -189,6 +190,19 @@ class Cia401Layout(Layout):
         self._register(0x600 + self.node_id, "sdo_request")
         self._register(0x580 + self.node_id, "sdo_response")
         self.od = od
+
+    def _build_packed(self) -> None:
+        """The PDOs' precompiled structs (None where a mapping does not fit one)."""
+        def packed(pdo: _Pdo):
+            fields = [(offset, size, var.data_type in canopen.objectdictionary.datatypes.SIGNED_TYPES)
+                      for var, offset, size in pdo.entries]
+            ok = all(var.data_type in canopen.objectdictionary.datatypes.INTEGER_TYPES for var, _, _ in pdo.entries)
+            return Packed.of(pdo.size, fields) if ok else None
+
+        self._tp, self._rp = packed(self.tpdo), packed(self.rpdo)
+        self._tp_sensors = [(q, self.tpdo.position(*key), self.signals[q].scaling) for q, (key, _) in self._sensor_keys.items()]
+        self._tp_counter = self.tpdo.position(*self._counter_key) if self._counter_key is not None else None
+        self._rp_valve = self.rpdo.position(*self._valve_key)
 
     @staticmethod
     def _raw(value: float, bounds: tuple[int, int]) -> int:
@@ -212,12 +226,32 @@ class Cia401Layout(Layout):
         return self.heartbeat_id
 
     def _encode_command(self, node_value: float, counter: int) -> bytes:
+        if self._rp is not None:
+            raw = [0] * len(self.rpdo.entries)
+            raw[self._rp_valve] = self._raw(node_value, self._valve_range)
+            return self._rp.pack(raw)
         return self.rpdo.encode({self._valve_key: self._raw(node_value, self._valve_range)})
 
     def _decode_command(self, data: bytes) -> tuple[float, int]:
+        if self._rp is not None:
+            return float(self._rp.unpack(data)[self._rp_valve]), 0
         return float(self.rpdo.decode(data)[self._valve_key]), 0
 
+    def _sensor_values(self, data: bytes) -> tuple[dict, int]:
+        if self._tp is None:
+            return super()._sensor_values(data)
+        raw = self._tp.unpack(data)
+        values = {q: sc.offset + sc.gain * raw[i] for q, i, sc in self._tp_sensors}
+        return values, (raw[self._tp_counter] if self._tp_counter is not None else 0)
+
     def _encode_sensors(self, node_values: dict, counter: int) -> bytes:
+        if self._tp is not None:
+            raw = [0] * len(self.tpdo.entries)
+            for q, i, _ in self._tp_sensors:
+                raw[i] = self._raw(node_values[q], self._sensor_keys[q][1])
+            if self._tp_counter is not None:
+                raw[self._tp_counter] = counter
+            return self._tp.pack(raw)
         raw = {key: self._raw(node_values[q], bounds) for q, (key, bounds) in self._sensor_keys.items()}
         if self._counter_key is not None:
             raw[self._counter_key] = counter
@@ -254,6 +288,8 @@ class Cia401Layout(Layout):
         if which == "tpdo" and self._counter_key is not None and new.position(*self._counter_key) is None:
             self._counter_key = None
         kind = "command" if which == "rpdo" else "sensors"
+        setattr(self, which, new)
+        self._build_packed()
         if new.cob_id != old.cob_id:
             self._kinds.pop(old.cob_id, None)
             self._extended.discard(old.cob_id)

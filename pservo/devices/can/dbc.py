@@ -13,7 +13,7 @@ from __future__ import annotations
 import cantools
 
 from pservo.devices.can.config import CanConfig
-from pservo.devices.can.layout import Layout
+from pservo.devices.can.layout import Layout, Packed
 from pservo.errors import BadInput
 
 MESSAGE_KEYS = {
@@ -100,11 +100,45 @@ class DbcLayout(Layout):
                 lo = raw_lo if s.minimum is None else max(raw_lo, s.minimum)
                 hi = raw_hi if s.maximum is None else min(raw_hi, s.maximum)
                 self._ranges[(msg.name, s.name)] = (lo, hi)
+        self._fast_command = self._packed(self.command)
+        self._fast_sensors = self._packed(self.sensors)
+        if self._fast_sensors is not None:
+            names = [sig.name for sig in self.sensors.signals]
+            self._sensor_fast = []
+            for q, name in self._sensor_signals.items():
+                sig, sc = self.sensors.get_signal_by_name(name), self.signals[q].scaling
+                # physical = rig offset + rig gain * (DBC offset + DBC scale * raw)
+                self._sensor_fast.append((q, names.index(name), sc.offset + sc.gain * sig.offset, sc.gain * sig.scale))
+            counter = self._sig["counter_signal"]
+            self._sensor_counter = names.index(counter) if counter in names else None
         for msg, kind in ((self.command, "command"), (self.sensors, "sensors"), (self.sync, "sync"), (self.control, "start"), (self.status, "heartbeat")):
             if msg is not None:
                 self._register(msg.frame_id, kind, extended=msg.is_extended_frame)
 
     # encoding helpers ----------------------------------------------------------
+    def _packed(self, msg):
+        """(Packed, per-signal (name, scale, offset, lo, hi, default)) when every signal of ``msg``
+        is a byte-aligned little-endian integer, else None (cantools does the work)."""
+        fields, info = [], []
+        for sig in msg.signals:
+            if (sig.is_float or sig.byte_order != "little_endian" or sig.start % 8 or sig.length not in (8, 16, 32, 64)
+                    or getattr(sig, "multiplexer_ids", None) or getattr(sig, "is_multiplexer", False)):
+                return None
+            fields.append((sig.start // 8, sig.length // 8, sig.is_signed))
+            lo, hi = self._ranges[(msg.name, sig.name)]
+            info.append((sig.name, sig.scale, sig.offset, lo, hi, sig.initial if sig.initial is not None else 0))
+        packed = Packed.of(msg.length, fields)
+        return None if packed is None else (packed, info)
+
+    @staticmethod
+    def _pack_fast(fast, values: dict) -> bytes:
+        packed, info = fast
+        raw = []
+        for (name, scale, offset, lo, hi, default), (rlo, rhi) in zip(info, packed.bounds):
+            value = min(hi, max(lo, values.get(name, default)))
+            raw.append(min(rhi, max(rlo, round((value - offset) / scale))))
+        return packed.pack(raw)
+
     def _encode(self, msg, values: dict) -> bytes:
         data = {}
         for s in msg.signals:
@@ -138,6 +172,8 @@ class DbcLayout(Layout):
         return None if self.status is None else self.status.frame_id
 
     def _encode_command(self, node_value: float, counter: int) -> bytes:
+        if self._fast_command is not None:
+            return self._pack_fast(self._fast_command, {self._valve_signal.name: node_value, self._sig["counter_signal"]: counter})
         return self._encode(self.command, {self._valve_signal.name: node_value, self._sig["counter_signal"]: counter})
 
     def _decode_command(self, data: bytes) -> tuple[float, int]:
@@ -147,7 +183,16 @@ class DbcLayout(Layout):
     def _encode_sensors(self, node_values: dict, counter: int) -> bytes:
         values = {self._sensor_signals[q]: v for q, v in node_values.items()}
         values[self._sig["counter_signal"]] = counter
+        if self._fast_sensors is not None:
+            return self._pack_fast(self._fast_sensors, values)
         return self._encode(self.sensors, values)
+
+    def _sensor_values(self, data: bytes) -> tuple[dict, int]:
+        if self._fast_sensors is None:
+            return super()._sensor_values(data)
+        raw = self._fast_sensors[0].unpack(data)
+        values = {q: off + k * raw[i] for q, i, off, k in self._sensor_fast}
+        return values, (int(raw[self._sensor_counter]) if self._sensor_counter is not None else 0)
 
     def _decode_sensors(self, data: bytes) -> tuple[dict, int]:
         decoded = self._decode(self.sensors, data)

@@ -415,6 +415,17 @@ class CanDevice(Device):
         self.trace_path = str(path)
         return path
 
+    def _log(self, msg: can.Message) -> None:
+        """One frame into the trace. BLF numbers channels (a name's trailing digits, which
+        for e.g. a test bus's name overflow its 16 bits): frames go in on channel 0. A
+        frame the writer refuses is counted, never a reason to stop the run."""
+        if msg.channel is not None and not isinstance(msg.channel, int):
+            msg.channel = None
+        try:
+            self.trace.on_message_received(msg)
+        except Exception:
+            self.stats["trace_errors"] = self.stats.get("trace_errors", 0) + 1
+
     def stop_trace(self) -> None:
         if self.trace is not None:
             trace, self.trace = self.trace, None
@@ -460,7 +471,7 @@ class CanDevice(Device):
                     del self._sent_count[old]
         if self.trace is not None:
             msg.timestamp = time.time()
-            self.trace.on_message_received(msg)
+            self._log(msg)
         try:
             # A send blocked longer than the node's command timeout is a failed bus:
             # by then the node has centred the valve by itself.
@@ -473,7 +484,7 @@ class CanDevice(Device):
         try:
             msg = self._bus.recv(timeout)
             if msg is not None and self.trace is not None:
-                self.trace.on_message_received(msg)
+                self._log(msg)
             return msg
         except (can.CanError, OSError) as exc:
             self._failure = self._failure or f"CAN receive failed: {exc}"

@@ -25,8 +25,9 @@ linux/can/error.h (SocketCAN error frames).
 from __future__ import annotations
 
 import math
+import struct
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import can
 
@@ -45,8 +46,7 @@ NODE_KINDS = ("sensors", "heartbeat", "emcy", "sdo_response")
 CAN_ERR_BUSOFF = 0x00000040
 
 
-@dataclass(frozen=True)
-class Received:
+class Received(NamedTuple):
     """A classified frame. ``kind``: command, sync, start (an NMT command: ``counter``
     is its specifier), sensors, heartbeat (``state`` 0 is a boot-up), emcy and
     sdo_request/sdo_response (``data`` the 8 bytes), bus_off, error, malformed."""
@@ -148,8 +148,7 @@ class Layout(ABC):
                 node_value, counter = self._decode_command(data)
                 return Received(kind, counter=counter, valve_v=self.signals["valve"].scaling.to_physical(node_value))
             if kind == "sensors":
-                node, counter = self._decode_sensors(data)
-                values = {q: self.signals[q].scaling.to_physical(v) for q, v in node.items()}
+                values, counter = self._sensor_values(data)
                 return Received(kind, counter=counter, values=values)
             if kind == "sync":
                 return Received(kind, counter=self._decode_sync(data))
@@ -164,6 +163,11 @@ class Layout(ABC):
         except Exception:  # bytes from the bus are outside input: a frame we cannot read never stops us
             return Received("malformed")
         return None
+
+    def _sensor_values(self, data: bytes) -> tuple[dict, int]:
+        """Sensor frame -> (physical values, counter); layouts with a packed fast path override it."""
+        node, counter = self._decode_sensors(data)
+        return {q: self.signals[q].scaling.to_physical(v) for q, v in node.items()}, counter
 
     def _message(self, frame_id: int | None, data: bytes) -> can.Message:
         if frame_id is None:
@@ -219,6 +223,51 @@ class Layout(ABC):
 
     def describe(self) -> dict:
         return {"layout": self.name, "frame_ids": {k: hex(v) for k, v in self.frame_ids().items()}}
+
+
+_CODES = {(1, False): "B", (1, True): "b", (2, False): "H", (2, True): "h", (4, False): "I", (4, True): "i",
+          (8, False): "Q", (8, True): "q"}
+
+
+class Packed:
+    """Byte-aligned little-endian integer fields of one frame, packed and unpacked
+    with one precompiled ``struct`` (no per-field Python objects on the hot path).
+    ``fields``: (byte offset, byte size, signed) in the caller's order; :meth:`unpack`
+    returns the raw integers in that order. ``Packed.of(...)`` is None when the
+    fields do not fit that shape (the layout then uses its general codec)."""
+
+    def __init__(self, frame_size: int, fields: list[tuple[int, int, bool]]):
+        order = sorted(range(len(fields)), key=lambda i: fields[i][0])
+        fmt, pos = "<", 0
+        for i in order:
+            offset, size, signed = fields[i]
+            if offset < pos or (size, signed) not in _CODES:
+                raise ValueError("fields overlap or have no struct code")
+            fmt += "x" * (offset - pos) + _CODES[(size, signed)]
+            pos = offset + size
+        if pos > frame_size:
+            raise ValueError("fields beyond the frame")
+        fmt += "x" * (frame_size - pos)
+        self.struct = struct.Struct(fmt)
+        self.size = frame_size
+        self._order = order
+        self._inverse = [order.index(i) for i in range(len(fields))]
+        self.bounds = [(-(1 << (8 * size - 1)), (1 << (8 * size - 1)) - 1) if signed else (0, (1 << (8 * size)) - 1)
+                       for _, size, signed in fields]
+
+    @classmethod
+    def of(cls, frame_size: int, fields) -> "Packed | None":
+        try:
+            return cls(frame_size, list(fields))
+        except ValueError:
+            return None
+
+    def unpack(self, data: bytes) -> list[int]:
+        raw = self.struct.unpack_from(data)  # struct.error (a ValueError... no: its own) if too short
+        return [raw[j] for j in self._inverse]
+
+    def pack(self, values: list[int]) -> bytes:
+        return self.struct.pack(*[values[i] for i in self._order])
 
 
 def make_layout(config: CanConfig) -> Layout:
