@@ -4,7 +4,9 @@ second process, the loop paced by the runner's deadline clock.
 
 Prints the lateness (tick start minus its deadline) median, p99 and max, and
 the overruns (ticks that started after the next deadline). Goal (issue 5):
-p99 <= 100 us and no overrun on this 2-core machine.
+p99 <= 100 us and no overrun on this 2-core machine. Issue 14: the CAN run's
+overruns within 2x of an empty deadline loop's run in its own process in the
+same window (started with the run, as long), printed as their ratio.
 
     .venv/bin/python bench/loop_timing.py                 # 60 s over CAN
     .venv/bin/python bench/loop_timing.py --duration 5    # a quick look
@@ -25,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import sys
 import tempfile
 import time
@@ -77,7 +80,37 @@ def _empty_loop_lateness(seconds: float, ts: float) -> np.ndarray:
         return np.array([clock.wait(k) for k in range(1, n + 1)])
 
 
+def _empty_loop_alongside(seconds: float, ts: float):
+    """An empty deadline loop in its own process for ``seconds``, started now: the
+    machine's floor in the same window as the run (the --empty-only mode of this script)."""
+    import subprocess
+
+    proc = subprocess.Popen([sys.executable, __file__, "--empty-only", f"{seconds:g}", "--ts", f"{ts:g}"],
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "ready"  # imports done: its start-up does not load the run's start
+    return proc
+
+
+def _go(proc) -> None:
+    proc.stdin.write("go\n")
+    proc.stdin.flush()
+
+
+def _empty_only(seconds: float, ts: float) -> None:
+    import json
+
+    print("ready", flush=True)
+    sys.stdin.readline()
+    late = _empty_loop_lateness(seconds, ts)
+    print(json.dumps({"ticks": int(late.size), "overruns": int(np.count_nonzero(late >= ts)),
+                      "p99_us": float(np.percentile(late, 99) * 1e6), "max_us": float(late.max() * 1e6)}))
+
+
 def main() -> None:
+    if len(sys.argv) > 2 and sys.argv[1] == "--empty-only":
+        ts = float(sys.argv[sys.argv.index("--ts") + 1]) if "--ts" in sys.argv else 1e-3
+        _empty_only(float(sys.argv[2]), ts)
+        return
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=60.0, help="test duration (s), default 60")
     ap.add_argument("--ts", type=float, default=1e-3, help="sample time (s), default 1 ms")
@@ -86,6 +119,9 @@ def main() -> None:
     ap.add_argument("--pin", action="store_true",
                     help="pin the loop and the emulator to two different cores (2+ cores); measured here it did not help")
     ap.add_argument("--mlock", action="store_true", help="mlockall(MCL_CURRENT | MCL_FUTURE) the loop's process")
+    ap.add_argument("--watchdog-s", type=float, default=0.5,
+                    help="the CAN rig's watchdog and max_delay_s for this measurement (s), default 0.5: a busy host "
+                         "starves the sensor for 50 ms now and then, and a run stopped by them measures nothing")
     args = ap.parse_args()
 
     emulator, emu_fifo = None, False
@@ -97,18 +133,32 @@ def main() -> None:
     floor = _empty_loop_lateness(3.0, args.ts)
     try:
         if args.device == "can":
-            emulator = EmulatorProcess(CAN_RIG, seed=1, args=("--duration", f"{args.duration + 60:g}")).start()
+            emulator = EmulatorProcess(CAN_RIG, seed=1, args=("--duration", f"{args.duration + 120:g}")).start()
             emu_fifo = args.fifo and _fifo(emulator.process.pid, 50)
             if pinned:
                 _pin(emulator.process.pid, cpus[0])
             time.sleep(0.5)
+        alongside = _empty_loop_alongside(args.duration, args.ts)
         with tempfile.TemporaryDirectory() as runs:
+            rig_path = None
+            if args.device == "can":
+                rig_path = Path(runs) / "rig.toml"
+                text = CAN_RIG.read_text().replace('"../can/', f'"{(CAN_RIG.parent.parent / "can").as_posix()}/')
+                text, n = re.subn(r"^watchdog_s = .*$", f"watchdog_s = {args.watchdog_s:g}", text, count=1, flags=re.M)
+                text, n = re.subn(r"^max_delay_s = .*$", f"max_delay_s = {args.watchdog_s:g}", text, count=1, flags=re.M)
+                text = re.sub(r"^open_timeout_s = .*$", "open_timeout_s = 10.0", text, count=1, flags=re.M)
+                rig_path.write_text(text)
+            _go(alongside)
             t0 = time.perf_counter()
             result = run_track("sine", "4", amplitude=0.1, offset=0.3, frequency=0.5, duration=args.duration,
-                               ts=args.ts, device=args.device, rig_path=CAN_RIG if args.device == "can" else None,
+                               ts=args.ts, device=args.device, rig_path=rig_path,
                                runs_dir=runs, seed=1, realtime=True)
             wall = time.perf_counter() - t0
             rec = open_run(result.path)
+        import json
+
+        out, _ = alongside.communicate(timeout=args.duration + 60)
+        same = json.loads(out)
     finally:
         if emulator is not None:
             emulator.stop()
@@ -135,6 +185,11 @@ def main() -> None:
         ("tracking ISE (P loop 4 V/m)", f"{m['ise']:.3g} m^2 s"),
         ("empty loop, 3 s before: p99/max", f"{np.percentile(floor, 99) * us:.1f} / {floor.max() * us:.1f} us, "
                                             f"{int(np.count_nonzero(floor >= args.ts))} overruns (the machine's floor)"),
+        ("empty loop, same window (own process)", f"{same['overruns']} overruns in {same['ticks']} ticks, p99 {same['p99_us']:.1f} us, "
+                                                   f"max {same['max_us']:.0f} us"),
+        ("overruns: run / empty loop, same window", f"{m['overruns']} / {same['overruns']} = "
+                                                    + (f"{m['overruns'] / same['overruns']:.2f}" if same["overruns"] else
+                                                       ("0 / 0" if not m["overruns"] else "inf")) + "   (goal <= 2)"),
         ("load average (1 min) at the end", f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} cores"),
     ]
     width = max(len(k) for k, _ in rows)
