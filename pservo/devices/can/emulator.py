@@ -170,6 +170,7 @@ class Emulator:
                                     on_state=self._state_changed, on_read=self._refresh_od, on_written=self._written)
         self.plant.command(self.rig.valve.centre_v)
         self._booted = False
+        self._pdo_modes = None  # (TPDO on SYNC, RPDO on SYNC, TPDO every n ticks): cached from the OD
 
     # state seen from outside --------------------------------------------------
     @property
@@ -332,6 +333,7 @@ class Emulator:
             self._report(0)  # the answer to the start request: the sample now, counter 0
 
     def _state_changed(self, old: int, new: int) -> None:
+        self._pdo_modes = None
         if new == OPERATIONAL and self.node is not None:
             self._apply_mapping()
         if old == OPERATIONAL and new != OPERATIONAL:
@@ -391,6 +393,7 @@ class Emulator:
             node.set(0x6411, 1, min(32767, max(-32768, raw)))
 
     def _written(self, index: int, sub: int) -> None:
+        self._pdo_modes = None
         if index == 0x6411 and sub == self.layout.signals["valve"].subindex and self.operational:
             self._accept_command(self.layout.signals["valve"].scaling.to_physical(self.node.get(index, sub)))
 
@@ -443,15 +446,28 @@ class Emulator:
 
     def _tpdo_synchronous(self) -> bool:
         """CANopen: TPDO on SYNC for transmission types 0..240; the DBC node per its mode."""
-        kind = self._transmission_type("tpdo")
-        return self.config.lockstep if kind is None else kind <= 240
+        if self._pdo_modes is None:
+            self._cache_pdo_modes()
+        return self._pdo_modes[0]
 
     def _rpdo_synchronous(self) -> bool:
-        kind = self._transmission_type("rpdo")
-        return self.config.lockstep if kind is None else kind <= 240
+        if self._pdo_modes is None:
+            self._cache_pdo_modes()
+        return self._pdo_modes[1]
 
     def _tpdo_event_ticks(self) -> int | None:
         """Free mode: a TPDO every this many ticks, or None (not event-driven)."""
+        if self._pdo_modes is None:
+            self._cache_pdo_modes()
+        return self._pdo_modes[2]
+
+    def _cache_pdo_modes(self) -> None:
+        """The PDO behaviour from the object dictionary, read once per change (SDO write, NMT)."""
+        kinds = [self._transmission_type(w) for w in ("tpdo", "rpdo")]
+        sync = [self.config.lockstep if k is None else k <= 240 for k in kinds]
+        self._pdo_modes = (sync[0], sync[1], self._event_ticks())
+
+    def _event_ticks(self) -> int | None:
         if self.node is None:
             return 1
         kind = self._transmission_type("tpdo")
@@ -469,7 +485,7 @@ class Emulator:
         self._run_starts()
         self._last_command = time.monotonic()
         self._latched_v = valve_v
-        if self.node is not None and EMCY_RPDO_TIMEOUT in self.node.active_errors:
+        if self.node is not None and self.node.has_error(EMCY_RPDO_TIMEOUT):
             self.node.clear_error(EMCY_RPDO_TIMEOUT)
         if not (self._rpdo_synchronous()):
             self.plant.command(valve_v)

@@ -263,6 +263,9 @@ class CanopenNode:
         if not self._errors:
             self._emcy(EMCY_ERROR_RESET, b"")
 
+    def has_error(self, code: int) -> bool:
+        return code in self._errors
+
     @property
     def active_errors(self) -> dict:
         return dict(self._errors)
