@@ -213,7 +213,8 @@ def test_stuck_sensor_over_can_at_the_sine_turning_point_fails_the_run_in_time(t
     plant = SimDevice(params, 1, rig=rig, **options)
     plant.advance(TS)  # compile the kernel before the paced run; the plant clock is now 1 ms ahead
     freeze = 1.0 + SINE_PEAK_S - 0.011  # 1 s approach (settle) + the phase
-    with served(rig, plant=plant, faults=Faults(stuck_after_s=freeze + TS)) as (emulator, device):
+    # fault times count from the run's start (the node's NMT start: plant time 1 ms here)
+    with served(rig, plant=plant, faults=Faults(stuck_after_s=freeze)) as (emulator, device):
         result = run_track("sine", "pid", device=device, runs_dir=tmp_path, seed=1)
         assert result.status == "failed" and result.reason.startswith("stuck sensor"), result.reason
         record = open_run(result.path)
