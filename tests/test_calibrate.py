@@ -33,6 +33,7 @@ def run(*args):
     return CliRunner().invoke(cli, [str(a) for a in args], catch_exceptions=False)
 
 
+@pytest.mark.slow  # some 70 s of simulated moves: 5..10 s
 def test_calibrate_recovers_the_hidden_null_and_sensor_scale_on_the_sim(tmp_path):
     rig = hidden_rig(tmp_path)
     before = rig.read_text()
@@ -73,6 +74,7 @@ def test_calibrate_never_overwrites_unless_asked(tmp_path):
     assert not list(tmp_path.glob("*.png"))
 
 
+@pytest.mark.slow  # lockstep round trips: some 20 s on the 2-core machine
 def test_a_calibrated_can_rig_folds_the_sensor_into_its_signal_scaling(tmp_path):
     """On the CAN rig (lockstep, in process) the hidden sensor offset/gain of the
     emulated node end in [can.signals.position], and the null in [valve]."""
@@ -87,7 +89,7 @@ def test_a_calibrated_can_rig_folds_the_sensor_into_its_signal_scaling(tmp_path)
     raw = copy.deepcopy(rig.raw)
     raw["cylinder"] = {"stroke_m": 0.6}
     rig = replace(rig, raw=raw)
-    fast = CalibrationOptions(hold_s=1.0, resolution_v=0.004, stop_offset_v=0.1)
+    fast = CalibrationOptions(hold_s=1.0, resolution_v=0.004, stop_offset_v=0.1, reposition_s=3.0)
     with served(rig) as (emulator, device):
         result = calibrate(device, rig, fast)
     assert result.valve_centre.value == pytest.approx(5.07, abs=0.005)

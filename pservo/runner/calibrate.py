@@ -45,6 +45,7 @@ class CalibrationOptions:
     stop_still_s: float = 0.3  #: ... over this long (s)
     stop_average_s: float = 0.3  #: readings averaged at each stop (s)
     stop_timeout_s: float = 30.0  #: a stop not reached within this is an error (s)
+    reposition_s: float = 5.0  #: longest P-loop repositioning before a hold (s)
     p_gain_v_m: float = 4.0  #: the P loop that repositions between holds (V/m; the paper's P loop)
     margin_fraction: float = 0.05  #: usable range: the stops less this fraction of the stroke
 
@@ -182,12 +183,13 @@ def calibrate(device: Device, rig, options: CalibrationOptions | None = None) ->
     )
 
 
-def _reposition(mover: _Mover, target: float, null_v: float, o: CalibrationOptions, timeout_s: float = 5.0) -> float:
+def _reposition(mover: _Mover, target: float, null_v: float, o: CalibrationOptions) -> float:
     """P loop to ``target`` (readings), then the null held for a moment: the piston at rest."""
     y = mover.trace["y"][-1] if mover.trace["y"] else mover.tick(null_v)
-    for _ in range(int(round(timeout_s / o.ts))):
+    for _ in range(int(round(o.reposition_s / o.ts))):
         error = target - y
         y = mover.tick(null_v + max(-1.0, min(1.0, o.p_gain_v_m * error)))
+        # at the target and at rest: a hold from there starts with the chambers settled
         if abs(error) < 2e-3 and len(mover.trace["y"]) > 50 and abs(mover.trace["y"][-50] - y) < 0.2e-3:
             break
     for _ in range(int(round(0.1 / o.ts))):
