@@ -60,6 +60,13 @@ def check(app: AppContext, duration: float, fmt: str) -> None:
         ("largest age", _fmt(report.age_max_s, 1e3, 2), "ms"),
         ("valve command", _fmt(report.valve_v, 1, 3), "V (centre)"),
     ]
+    node = report.device.get("node") or {}
+    if node:  # a CANopen node: who it said it is (SDO), as the run files record it
+        rows.append(("node device type", f"{node.get('device_type', '-')} (CiA {node.get('profile', '-')})", ""))
+        rows.append(("node identity", ", ".join(f"{k} {v}" for k, v in node.get("identity", {}).items()) or "-", ""))
+        for key in ("device_name", "hardware_version", "software_version"):
+            if key in node:
+                rows.append((f"node {key.replace('_', ' ')}", plain(node[key]), ""))
     for key, value in report.link.items():
         rows.append((key.replace("_", " "), "-" if value is None else (f"{value:.3f}" if isinstance(value, float) else str(value)), ""))
     for row in rows:

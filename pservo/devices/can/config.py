@@ -27,6 +27,12 @@ Read from :attr:`pservo.store.rigfile.Rig.raw` (the common ``[device]``,
     [can.canopen]                   # layout = "canopen"
     eds = "../can/analog-io-node.eds"
     node_id = 5
+    profile = 401                   # refused: a node whose 0x1000 low word differs
+    vendor_id = 0x0                 # optional: refused, a node whose 0x1018 differs
+    product_code = 0x1              #   (also revision)
+    tpdo_mapping = [0x64010110, ...] # optional: written by SDO at connect (also rpdo_mapping)
+    sdo_timeout_s = 0.5             # an SDO answer must come within this
+    heartbeat_timeout_s = 0.35      # default 3 x heartbeat_period_s + 50 ms
 
     [can.signals.valve]             # physical = offset + gain * node value
     signal = "AO1_Voltage"          # (dbc)  or  index = 0x6411, subindex = 1 (canopen)
