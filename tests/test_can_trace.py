@@ -29,6 +29,11 @@ def test_a_can_run_leaves_a_readable_trace_beside_its_file(tmp_path):
     n = len(record.signals["position"])
     # one RPDO, one SYNC and one TPDO per tick (the device's own frames included)
     assert ids.count(0x205) >= n and ids.count(0x080) >= n and ids.count(0x185) >= n - 1
+    # its head: the connection (NMT reset communication, the boot-up, SDO, NMT start)
+    assert (frames[0].arbitration_id, bytes(frames[0].data)) == (0x000, bytes([0x82, 5]))
+    assert (0x705, b"\x00") in [(m.arbitration_id, bytes(m.data)) for m in frames[:5]]
+    assert 0x605 in ids[: ids.index(0x205)] and 0x585 in ids[: ids.index(0x205)]
+    assert bytes([0x01, 5]) in [bytes(m.data) for m in frames if m.arbitration_id == 0]
     rpdo = next(m for m in frames if m.arbitration_id == 0x205)
     assert len(rpdo.data) == 2 and rpdo.timestamp > 1e9  # wall-clock time stamps
     asc = tmp_path / "trace.asc"

@@ -168,8 +168,11 @@ class CanDevice(Device):
         self._late_probes = 0
         self.emcy: list[tuple[float, int, int]] = []  #: EMCY received: (monotonic time, code, error register)
         self._hb_timeout = self._heartbeat_timeout()
+        self._startup_frames: tuple = ()
         self.trace = None  #: the CAN trace writer (start_trace), if any
         self.trace_path = None
+        # the frames of the start-up (reset, boot-up, SDO, start): the head of every trace
+        self._startup: list[can.Message] | None = []
         try:
             self._connect()
         except BaseException:
@@ -217,6 +220,8 @@ class CanDevice(Device):
             self._check_bus()
         self._fresh_tick = 0
         self._started = True
+        self._startup_frames = tuple(self._startup or ())
+        self._startup = None
         self._node_seen = time.monotonic()  # heartbeats are watched from here on
         self._next_probe = time.monotonic()
 
@@ -413,7 +418,16 @@ class CanDevice(Device):
         path = Path(run_path).with_suffix(suffix)
         self.trace = can.Logger(str(path))
         self.trace_path = str(path)
+        for msg in self._startup_frames:  # the connection's frames first: reset, boot-up, SDO, start
+            self._log(msg)
         return path
+
+    def _keep(self, msg: can.Message) -> None:
+        """A start-up frame, kept for the head of the trace (until the start, at most 5000)."""
+        if self._started or len(self._startup) >= 5000:
+            self._startup = None if self._started else self._startup
+            return
+        self._startup.append(msg)
 
     def _log(self, msg: can.Message) -> None:
         """One frame into the trace. BLF numbers channels (a name's trailing digits, which
@@ -472,6 +486,9 @@ class CanDevice(Device):
         if self.trace is not None:
             msg.timestamp = time.time()
             self._log(msg)
+        elif self._startup is not None:
+            msg.timestamp = time.time()
+            self._keep(msg)
         try:
             # A send blocked longer than the node's command timeout is a failed bus:
             # by then the node has centred the valve by itself.
@@ -483,8 +500,11 @@ class CanDevice(Device):
     def _recv(self, timeout: float) -> can.Message | None:
         try:
             msg = self._bus.recv(timeout)
-            if msg is not None and self.trace is not None:
-                self._log(msg)
+            if msg is not None:
+                if self.trace is not None:
+                    self._log(msg)
+                elif self._startup is not None:
+                    self._keep(msg)
             return msg
         except (can.CanError, OSError) as exc:
             self._failure = self._failure or f"CAN receive failed: {exc}"
