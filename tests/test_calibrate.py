@@ -111,3 +111,20 @@ def test_check_warns_on_an_uncalibrated_can_rig():
     assert "never calibrated" in needs_calibration(can)
     assert needs_calibration(load_rig(calibration("laski/rig-sim.toml"))) is None  # nothing hidden: nominal
     assert needs_calibration(replace(can, raw={**can.raw, "calibration": {"date": "x"}})) is None
+
+
+@pytest.mark.slow  # some 100 s of simulated moves
+def test_friction_map_recovers_the_sims_stribeck_parameters(tmp_path):
+    """Steady moves at constant valve offsets (warm seals: cold_state 0): the
+    Stribeck fit's Fs, Fc and b within 15 % of the sim's 30 N, 22 N, 110 N s/m."""
+    rig = hidden_rig(tmp_path, cold_state=0.0)
+    out = tmp_path / "calibrated.toml"
+    result = run("--rig", rig, "--seed", "2", "calibrate", "-o", out, "--friction", "--format", "json")
+    assert result.exit_code == 0, result.output
+    friction = json.loads(result.stdout)["calibration"]["friction"]
+    assert friction["static_n"] == pytest.approx(30.0, rel=0.15)
+    assert friction["coulomb_n"] == pytest.approx(22.0, rel=0.15)
+    assert friction["viscous_n_s_m"] == pytest.approx(110.0, rel=0.15)
+    assert len(friction["points"]) >= 10 and {p[0] > 0 for p in friction["points"]} == {True, False}
+    assert (tmp_path / "calibrated-calibration-friction.png").stat().st_size > 10_000
+    assert load_rig(out).raw["calibration"]["friction"]["coulomb_n"] == friction["coulomb_n"]

@@ -93,3 +93,60 @@ def calibration_figure(trace: dict, result, path):
     ax2.legend(loc="best", fontsize=8)
     fig.suptitle("pservo calibrate: valve null, sensor end stops")
     return _save(fig, path)
+
+
+def stribeck(v, fs: float, fc: float, vs: float, b: float):
+    """F(v) = sgn(v) [Fc + (Fs - Fc) exp(-(|v| / vs)^2)] + b v (docs/physics.md)."""
+    import numpy as np
+
+    v = np.asarray(v, dtype=float)
+    return np.sign(v) * (fc + (fs - fc) * np.exp(-((np.abs(v) / vs) ** 2))) + b * v
+
+
+def stribeck_fit(velocities, forces) -> dict:
+    """Least-squares fit of :func:`stribeck` to (v, F) points of steady moves in both
+    directions: Fs, Fc, vs, b with standard uncertainties from the Jacobian
+    (residual variance x (J^T J)^-1)."""
+    import numpy as np
+    from scipy.optimize import least_squares
+
+    v, f = np.asarray(velocities, float), np.asarray(forces, float)
+    if v.size < 5 or not (np.any(v > 0) and np.any(v < 0)):
+        raise ValueError("a friction map needs at least 5 steady moves in both directions")
+    fc0 = float(np.min(np.abs(f)))
+    fit = least_squares(lambda q: stribeck(v, *q) - f, [1.2 * fc0, fc0, 0.01, 100.0],
+                        bounds=([0.0, 0.0, 1e-4, 0.0], [1e4, 1e4, 1.0, 1e5]))
+    dof = max(1, v.size - 4)
+    s2 = float(np.sum(fit.fun**2)) / dof
+    try:
+        cov = np.linalg.inv(fit.jac.T @ fit.jac) * s2
+        u = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    except np.linalg.LinAlgError:
+        u = np.full(4, np.nan)
+    names = ("static_n", "coulomb_n", "stribeck_velocity_m_s", "viscous_n_s_m")
+    out = {k: float(x) for k, x in zip(names, fit.x)}
+    out.update({f"{k}_u": float(x) for k, x in zip(names, u)})
+    out["rms_residual_n"] = float(np.sqrt(np.mean(fit.fun**2)))
+    return out
+
+
+def friction_figure(points, fit: dict, path):
+    """The measured (v, F) points and the fitted Stribeck curve."""
+    import numpy as np
+
+    from pservo.analysis.figures import _plt, _save
+
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    v = np.array([p[0] for p in points])
+    f = np.array([p[1] for p in points])
+    ax.plot(v * 1e3, f, "o", label="steady moves: A (p1 - p2)")
+    grid = np.concatenate([-np.geomspace(abs(v).max(), 1e-4, 200), np.geomspace(1e-4, abs(v).max(), 200)])
+    q = (fit["static_n"], fit["coulomb_n"], fit["stribeck_velocity_m_s"], fit["viscous_n_s_m"])
+    ax.plot(grid * 1e3, stribeck(grid, *q), "k-", lw=1,
+            label=f"Fs {q[0]:.1f} N, Fc {q[1]:.1f} N, vs {q[2] * 1e3:.1f} mm/s, b {q[3]:.0f} N s/m")
+    ax.set_xlabel("velocity (mm/s)")
+    ax.set_ylabel("friction force (N)")
+    ax.legend(fontsize=8)
+    ax.set_title("pservo calibrate --friction: Stribeck curve")
+    return _save(fig, path)

@@ -78,9 +78,10 @@ def check(app: AppContext, duration: float, fmt: str) -> None:
 @click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), required=True, help="The calibrated rig file to write.")
 @click.option("--overwrite", is_flag=True, help="Replace OUTPUT if it exists (also when it is the input rig file).")
 @click.option("--figure", type=click.Path(dir_okay=False, path_type=Path), help="The figure (default: OUTPUT's name with -calibration.png).")
+@click.option("--friction", is_flag=True, help="Also map friction: steady moves both ways, a Stribeck fit and its figure (after a warm-up).")
 @click.option("--format", "fmt", type=click.Choice(["table", "json"]), default="table", show_default=True)
 @click.pass_obj
-def calibrate_cmd(app: AppContext, output: Path, overwrite: bool, figure, fmt: str) -> None:
+def calibrate_cmd(app: AppContext, output: Path, overwrite: bool, figure, friction: bool, fmt: str) -> None:
     """Find the valve's null and the position sensor's offset and scale on the
     device (--device, --rig) by slow moves, up to both end stops; write them into
     a new rig file (-o), print them with their uncertainties, draw a figure.
@@ -89,10 +90,10 @@ def calibrate_cmd(app: AppContext, output: Path, overwrite: bool, figure, fmt: s
     The moves leave the soft limits on purpose (to the end stops), slowly;
     keep clear of the rig. The stroke comes from the rig file's
     [cylinder] stroke_m (the cylinder's data sheet)."""
-    from pservo.analysis.calibration import calibration_figure
+    from pservo.analysis.calibration import calibration_figure, friction_figure
     from pservo.devices import open_device
     from pservo.errors import BadInput
-    from pservo.runner.calibrate import calibrate, calibrated_rig, stroke_of
+    from pservo.runner.calibrate import CalibrationOptions, calibrate, calibrated_rig, piston_area_of, stroke_of
     from pservo.store.modelfile import write_toml
     from pservo.store.rigfile import resolve_rig
 
@@ -104,16 +105,22 @@ def calibrate_cmd(app: AppContext, output: Path, overwrite: bool, figure, fmt: s
     if not output.parent.is_dir():
         raise BadInput(f"cannot write {output}: no folder {output.parent}")
     stroke_of(rig)  # before anything moves
+    if friction:
+        piston_area_of(rig)
     figure = figure or output.with_name(output.stem + "-calibration.png")
     with open_device(app.device, app.rig, app.seed, app.realtime) as device:
         app.err.print(f"calibrating {plain(app.device)}: valve null, then both end stops (the piston will move to them)")
-        result = calibrate(device, getattr(device, "rig", None) or rig)
+        result = calibrate(device, getattr(device, "rig", None) or rig, CalibrationOptions(friction=friction))
     raw = calibrated_rig(rig, result, str(rig.path))
     _paths_relative_to(raw, rig, output)
     write_toml(output, raw, "the rig file")
     calibration_figure(result.trace, result, figure)
+    figures = [figure]
+    if result.friction is not None:
+        figures.append(friction_figure(result.friction["points"], result.friction, figure.with_name(figure.stem + "-friction.png")))
     if fmt == "json":
-        app.out.print_json(json.dumps({"rig": str(output), "figure": str(figure), "calibration": raw["calibration"]}))
+        app.out.print_json(json.dumps({"rig": str(output), "figures": [str(f) for f in figures],
+                                       "figure": str(figure), "calibration": raw["calibration"]}))
         return
     table = Table(title=f"pservo calibrate: {plain(rig.name)}", show_header=True)
     for name, justify in (("quantity", "left"), ("value", "right"), ("u (k=1)", "right"), ("unit", "left")):
@@ -122,7 +129,8 @@ def calibrate_cmd(app: AppContext, output: Path, overwrite: bool, figure, fmt: s
         table.add_row(*row)
     app.out.print(table)
     app.out.print(str(output))
-    app.out.print(str(figure))
+    for path in figures:
+        app.out.print(str(path))
 
 
 def _paths_relative_to(raw: dict, rig, output: Path) -> None:

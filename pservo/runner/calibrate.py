@@ -48,6 +48,9 @@ class CalibrationOptions:
     reposition_s: float = 5.0  #: longest P-loop repositioning before a hold (s)
     p_gain_v_m: float = 4.0  #: the P loop that repositions between holds (V/m; the paper's P loop)
     margin_fraction: float = 0.05  #: usable range: the stops less this fraction of the stroke
+    friction: bool = False  #: also map friction (steady moves at these offsets from the null, both ways)
+    friction_offsets_v: tuple = (0.004, 0.005, 0.006, 0.008, 0.012, 0.02, 0.04, 0.08, 0.15)
+    friction_timeout_s: float = 10.0  #: longest steady move (s)
 
 
 @dataclass
@@ -60,6 +63,7 @@ class CalibrationResult:
     sensor_gain: Estimate
     usable_min_m: float
     usable_max_m: float
+    friction: dict | None = None  #: Stribeck fit (static_n, coulomb_n, ...), with its points
     holds: list = field(default_factory=list)  #: (command V, drift m/s, moved)
     trace: dict = field(default_factory=dict)  #: t, y, u of every sample
     device: dict = field(default_factory=dict)
@@ -74,7 +78,13 @@ class CalibrationResult:
             ("sensor gain", f"{self.sensor_gain.value:.5f}", f"{self.sensor_gain.u:.1e}", "-"),
             ("stroke (rig file)", f"{self.stroke_m * 1e3:.1f}", "not measured", "mm"),
             ("usable range", f"{self.usable_min_m * 1e3:.1f} .. {self.usable_max_m * 1e3:.1f}", "", "mm"),
-        ]
+        ] + ([] if self.friction is None else [
+            ("static friction Fs", f"{self.friction['static_n']:.1f}", f"{self.friction['static_n_u']:.1f}", "N"),
+            ("Coulomb friction Fc", f"{self.friction['coulomb_n']:.1f}", f"{self.friction['coulomb_n_u']:.1f}", "N"),
+            ("Stribeck velocity vs", f"{self.friction['stribeck_velocity_m_s'] * 1e3:.1f}",
+             f"{self.friction['stribeck_velocity_m_s_u'] * 1e3:.1f}", "mm/s"),
+            ("viscous b", f"{self.friction['viscous_n_s_m']:.0f}", f"{self.friction['viscous_n_s_m_u']:.0f}", "N s/m"),
+        ])
 
 
 class _Mover:
@@ -166,6 +176,9 @@ def calibrate(device: Device, rig, options: CalibrationOptions | None = None) ->
             raise DeviceError(f"the valve null is not within {centre:g} +- {o.search_v:g} V: is the valve connected the right way round?")
         y_min = _to_stop(mover, null.value - o.stop_offset_v, o, quantum)
         y_max = _to_stop(mover, null.value + o.stop_offset_v, o, quantum)
+        friction = None
+        if o.friction:
+            friction = _friction_map(mover, rig, null.value, y_min.value, y_max.value, stroke, o)
         _reposition(mover, 0.5 * (y_min.value + y_max.value), null.value, o)
     finally:
         try:
@@ -178,7 +191,7 @@ def calibrate(device: Device, rig, options: CalibrationOptions | None = None) ->
     margin = o.margin_fraction * stroke
     return CalibrationResult(
         stroke_m=stroke, valve_centre=null, reading_min=y_min, reading_max=y_max, sensor_offset=offset,
-        sensor_gain=gain, usable_min_m=margin, usable_max_m=stroke - margin, holds=search.holds,
+        sensor_gain=gain, usable_min_m=margin, usable_max_m=stroke - margin, holds=search.holds, friction=friction,
         trace=mover.trace, device=device.describe(),
     )
 
@@ -195,6 +208,59 @@ def _reposition(mover: _Mover, target: float, null_v: float, o: CalibrationOptio
     for _ in range(int(round(0.1 / o.ts))):
         y = mover.tick(null_v + max(-1.0, min(1.0, o.p_gain_v_m * (target - y))))
     return y
+
+
+def piston_area_of(rig) -> float:
+    """The piston's area (m^2) from ``[cylinder] bore_m``, else ``[sim] bore_m``, else the sim's."""
+    for section in ("cylinder", "sim"):
+        bore = rig.section(section).get("bore_m")
+        if bore is not None:
+            if isinstance(bore, bool) or not isinstance(bore, (int, float)) or not bore > 0:
+                raise BadInput(f"rig file {rig.path} [{section}]: bore_m must be a positive length (m), not {bore!r}")
+            return math.pi * float(bore) ** 2 / 4.0
+    if rig.kind == "sim":
+        from pservo.devices.sim.params import SimParams
+
+        return SimParams().area_m2
+    raise BadInput(f"rig file {rig.path}: a friction map needs the piston's bore: add [cylinder] bore_m = ... (m)")
+
+
+def _friction_map(mover: _Mover, rig, null_v: float, y_lo: float, y_hi: float, stroke: float, o: CalibrationOptions) -> dict:
+    """Steady moves at constant valve offsets, both ways: in steady motion the
+    pressure force A (p1 - p2) is the friction at that velocity (the load is
+    rig.raw's concern: none on the shipped rigs). Fits the Stribeck curve."""
+    from pservo.analysis.calibration import stribeck_fit
+
+    area = piston_area_of(rig)
+    span = y_hi - y_lo
+    gain = span / stroke
+    points = []
+    for d in o.friction_offsets_v:
+        for sign in (1.0, -1.0):
+            start, end = (y_lo + 0.1 * span, y_lo + 0.9 * span) if sign > 0 else (y_lo + 0.9 * span, y_lo + 0.1 * span)
+            _reposition(mover, start, null_v, o)
+            ys, forces = [], []
+            for _ in range(int(round(o.friction_timeout_s / o.ts))):
+                y = mover.tick(null_v + sign * d)
+                sample = mover.device.read()
+                ys.append(y)
+                forces.append(area * (sample.p1 - sample.p2))
+                if sign * (y - end) > 0:
+                    break
+            half = len(ys) // 2
+            if half < 10 or not all(math.isfinite(f) for f in forces[half:]):
+                if not all(math.isfinite(f) for f in forces):
+                    raise BadInput("a friction map needs the chamber pressures p1 and p2 (not measured on this rig)")
+                continue
+            n = len(ys) - half
+            t = [k * o.ts for k in range(n)]
+            tm, ym = sum(t) / n, sum(ys[half:]) / n
+            slope = sum((tk - tm) * (yk - ym) for tk, yk in zip(t, ys[half:])) / sum((tk - tm) ** 2 for tk in t)
+            points.append((slope / gain, sum(forces[half:]) / n, null_v + sign * d))
+    fit = stribeck_fit([p[0] for p in points], [p[1] for p in points])
+    fit["points"] = [[round(v, 6), round(f, 4), round(c, 5)] for v, f, c in points]
+    fit["piston_area_m2"] = area
+    return fit
 
 
 def _to_stop(mover: _Mover, command_v: float, o: CalibrationOptions, quantum: float) -> Estimate:
@@ -252,6 +318,8 @@ def calibrated_rig(rig, result: CalibrationResult, source: str) -> dict:
         "applied": f"[valve] centre_v, {applied}, [limits] within the usable range",
         "note": "uncertainties: standard (k = 1); the stroke's tolerance is not included",
     }
+    if result.friction is not None:
+        raw["calibration"]["friction"] = {k: v for k, v in result.friction.items()}
     return raw
 
 
