@@ -117,10 +117,11 @@ def test_lost_master_command_timeout_centres_the_valve_free_mode():
     rig = can_rig("canopen", "free", command_timeout_s=0.05)
     with served(rig, plant=RampPlant()) as (emulator, device):
         device.command(8.0)
-        assert wait_until(lambda: emulator.valve_v == pytest.approx(8.0, abs=1e-3), 1.0)
-        # the master stops commanding (a hung loop): the node centres by itself
-        assert wait_until(lambda: emulator.valve_v == CENTRE, 1.0)
-        assert emulator.stats["command_timeouts"] == 1
+        # (not "the valve is at 8 V now": a test thread starved for 50 ms on a busy host would miss it)
+        assert wait_until(lambda: emulator.stats["commands"] >= 1, 1.0)
+        # the master stops commanding (a hung loop): the node centres by itself, once
+        assert wait_until(lambda: emulator.stats["command_timeouts"] == 1, 1.0)
+        assert emulator.valve_v == CENTRE
 
 
 def test_close_centres_the_valve_at_once():
