@@ -85,3 +85,10 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(getattr(pytest.mark, kind))
         if item.nodeid.startswith(SLOW):
             item.add_marker(pytest.mark.slow)
+
+
+@pytest.fixture(autouse=True)
+def _private_realisation_cache(tmp_path_factory, monkeypatch):
+    """Controllers designed at load in a test (and in the CLI processes it starts)
+    are cached in a folder of the test session, never in the user's ~/.cache."""
+    monkeypatch.setenv("PSERVO_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "realisations"))

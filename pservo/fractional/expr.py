@@ -7,8 +7,11 @@ Grammar (recursive descent; ``^`` binds tighter than unary minus, as in MATLAB):
     unary    := ("+" | "-") unary | power
     power    := atom ("^" exponent)?
     exponent := ["+" | "-"] number | "(" ["+" | "-"] number ")"
-    atom     := number | "s" | "(" expr ")"
+    atom     := number | "s" | "(" expr ")" | "exp" "(" expr ")"
     number   := digits ["." digits] [("e" | "E") ["+" | "-"] digits]  (or ".5")
+
+``exp(-T*s)`` is a dead time of T seconds (its argument must be k*s, a real
+multiple of s: ``exp(-0.05*s)``, ``exp(-s/20)``); it is the only function.
 
 A real exponent is allowed on a single term (``s^1.717``, ``(2*s)^0.5``); any
 other sub-expression takes integer exponents only. Errors are
@@ -26,6 +29,11 @@ from pservo.fractional.fotf import FOTF
 _NUMBER = re.compile(r"(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?")
 #: Deepest nesting of parentheses (the parser recurses once per level).
 MAX_DEPTH = 100
+#: Longest expression (characters): far beyond any transfer function, short of a file's worth.
+MAX_EXPRESSION_LENGTH = 10_000
+#: Largest |order| of a term (an exponent of s, as written or after expanding): beyond it
+#: (jw)^a overflows float64 across the frequency range pservo evaluates; no rig has such orders.
+MAX_ORDER = 100
 _NAME = re.compile(r"[^\W\d]\w*")
 
 
@@ -51,7 +59,7 @@ class _Parser:
     def _error(self, what: str) -> ExpressionError:
         found = self.text[self.pos] if self.pos < len(self.text) else "end of text"
         found = found if found == "end of text" else repr(found)
-        return ExpressionError(f"bad expression {self.text!r}: {what} at column {self.pos + 1} (found {found})")
+        return ExpressionError(f"bad expression {_short(self.text)}: {what} at column {self.pos + 1} (found {found})")
 
     def _expect(self, char: str) -> None:
         if self._peek() != char:
@@ -83,8 +91,13 @@ class _Parser:
         while self._peek() in ("+", "-"):
             op = self.text[self.pos]
             self.pos += 1
+            at = self.pos
             rhs = self._term()
-            value = value + rhs if op == "+" else value - rhs
+            try:
+                value = value + rhs if op == "+" else value - rhs
+            except ValueError as exc:  # terms with different dead times
+                self.pos = at
+                raise self._error(str(exc)) from None
         return value
 
     def _term(self) -> FOTF:
@@ -123,8 +136,14 @@ class _Parser:
         if not float(exponent).is_integer() and not base.is_monomial:
             self.pos = at
             raise self._error("a real exponent needs a single term such as s or (2*s) as its base")
+        if abs(exponent) > MAX_ORDER:
+            self.pos = at
+            raise self._error(f"exponent {exponent:g} is beyond +-{MAX_ORDER}")
         try:
             return base**exponent
+        except OverflowError:
+            self.pos = at
+            raise self._error("number too large (the power overflows)") from None
         except (ValueError, ZeroDivisionError) as exc:
             self.pos = at
             raise self._error(str(exc)) from None
@@ -148,6 +167,8 @@ class _Parser:
     def _atom(self) -> FOTF:
         char = self._peek()
         name = _NAME.match(self.text, self.pos)
+        if name and name.group(0) == "exp":
+            return self._exp()
         if name and name.group(0) != "s":
             raise self._error(f"unknown name {name.group(0)!r} (the only variable is s)")
         if char == "s":
@@ -167,8 +188,51 @@ class _Parser:
         raise self._error("expected a number, s or '('")
 
 
+    def _dead_time_arg(self, at: int, value: FOTF) -> float:
+        if not value.num:
+            return 0.0
+        if value.has_delay or not value.is_monomial or value.monomial()[1] != 1.0:
+            self.pos = at
+            raise self._error(f"exp() takes -T*s, a dead time of T seconds, not {value}")
+        return -value.monomial()[0]
+
+    def _exp(self) -> FOTF:
+        self.pos += 3
+        if self._peek() != "(":
+            raise self._error("expected '(' after exp")
+        if self.depth >= MAX_DEPTH:
+            raise self._error(f"parentheses nested deeper than {MAX_DEPTH}")
+        self.pos += 1
+        self.depth += 1
+        at = self.pos
+        value = self._expr()
+        self._expect(")")
+        self.depth -= 1
+        return FOTF.dead_time(self._dead_time_arg(at, value))
+
+
 def parse(text: str) -> FOTF:
-    """Parse ``text`` into an :class:`FOTF`; raises :class:`ExpressionError`."""
+    """Parse ``text`` into an :class:`FOTF`; raises :class:`ExpressionError`.
+
+    Also refused: text over :data:`MAX_EXPRESSION_LENGTH` characters, a result with
+    a term of order beyond +-:data:`MAX_ORDER`, and numbers that overflow."""
     if not isinstance(text, str):
         raise ExpressionError(f"expression must be text, not {type(text).__name__}")
-    return _Parser(text).parse()
+    if len(text) > MAX_EXPRESSION_LENGTH:
+        raise ExpressionError(f"expression of {len(text)} characters, more than {MAX_EXPRESSION_LENGTH}")
+    try:
+        tf = _Parser(text).parse()
+    except OverflowError:
+        raise ExpressionError(f"bad expression {_short(text)}: a number too large (overflow)") from None
+    except ExpressionError:
+        raise
+    except BadInput as exc:  # a non-finite term from the algebra: 1e200*1e200
+        raise ExpressionError(f"bad expression {_short(text)}: {exc} (overflow)") from None
+    orders = [abs(e) for _, e in (*tf.num, *tf.den)]
+    if orders and max(orders) > MAX_ORDER:
+        raise ExpressionError(f"bad expression {_short(text)}: a term of order {max(orders):g}, beyond +-{MAX_ORDER}")
+    return tf
+
+
+def _short(text: str, limit: int = 80) -> str:
+    return repr(text) if len(text) <= limit else repr(text[: limit - 3] + "...")

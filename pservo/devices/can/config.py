@@ -47,11 +47,11 @@ DBC factor applied), or the CANopen object's raw integer.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from pservo.errors import BadInput
+from pservo.store.schema import Num
 
 LAYOUTS = ("dbc", "canopen")
 MODES = ("free", "lockstep")
@@ -122,13 +122,11 @@ class CanConfig:
         return kwargs
 
 
-def _number(table: dict, key: str, where: str, default: float, positive: bool = True) -> float:
-    value = table.get(key, default)
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise BadInput(f"{where}: {key} must be a number, not {value!r}")
-    if positive and not value > 0:
-        raise BadInput(f"{where}: {key} must be positive, not {value!r}")
-    return float(value)
+def _number(table: dict, key: str, where: str, default: float, positive: bool = True, high: float | None = None,
+            unit: str = "") -> float:
+    # through pservo.store.schema: finite, and a huge TOML integer is out of range, not an OverflowError
+    spec = Num(unit, 0.0, high, low_open=True) if positive else Num(unit, None, high)
+    return float(spec.check(table.get(key, default), key, where))
 
 
 def _string(table: dict, key: str, where: str, default: str | None = None) -> str:
@@ -231,12 +229,12 @@ def parse_can_section(raw: dict, rig_path: Path | None = None) -> CanConfig:
         layout=layout,
         mode=mode,
         bitrate=bitrate,
-        sample_time_s=_number(section, "sample_time_s", here, 0.001),
-        heartbeat_period_s=_number(section, "heartbeat_period_s", here, 0.1),
-        command_timeout_s=_number(section, "command_timeout_s", here, 0.1),
-        reply_timeout_s=_number(section, "reply_timeout_s", here, 0.05),
-        open_timeout_s=_number(section, "open_timeout_s", here, 1.0),
-        max_delay_s=_number(section, "max_delay_s", here, 0.025),
+        sample_time_s=_number(section, "sample_time_s", here, 0.001, high=0.1, unit="s"),
+        heartbeat_period_s=_number(section, "heartbeat_period_s", here, 0.1, high=10.0, unit="s"),
+        command_timeout_s=_number(section, "command_timeout_s", here, 0.1, high=10.0, unit="s"),
+        reply_timeout_s=_number(section, "reply_timeout_s", here, 0.05, high=10.0, unit="s"),
+        open_timeout_s=_number(section, "open_timeout_s", here, 1.0, high=60.0, unit="s"),
+        max_delay_s=_number(section, "max_delay_s", here, 0.025, high=10.0, unit="s"),
         bus_options=dict(bus_options),
         signals=signals,
         dbc=dbc,
