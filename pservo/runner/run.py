@@ -219,11 +219,15 @@ def execute_plan(
                 expected_samples=full.n + 1,
                 expected_events=len(full.marks) + len(full.phases) + MAX_SATURATION_EVENTS + 1,
             )
+            if hasattr(dev, "start_trace"):  # CAN: the raw bus, beside the run file and named in it
+                runfile.set_attrs(can_trace=dev.start_trace(runfile.path).name)
             monitor = SafetyMonitor(rig.limits, dev.valve.centre_v, full.ts)
             outcome = run_loop(full, dev, control, runfile, monitor, stop, paced=paced, progress=progress,
                                finish=finish, watch=watch, observer=observer)
             stop.done = True
         finally:
+            if hasattr(dev, "stop_trace"):
+                dev.stop_trace()
             if owned:
                 dev.close()
     summary = {

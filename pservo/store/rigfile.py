@@ -86,8 +86,8 @@ DEVICE_FIELDS = {"kind": Text(choices=("sim", "can")), "name": Text(required=Fal
 #: keys a CAN rig must give (the stuck-sensor thresholds have measured defaults)
 CAN_REQUIRED = {"valve": ("centre_v", "min_v", "max_v"),
                 "limits": ("position_min_m", "position_max_m", "watchdog_s", "max_error_m")}
-#: top-level tables of a rig file
-SECTIONS = ("device", "valve", "limits", "sim", "model", "can")
+#: top-level tables of a rig file (cylinder, sensor, calibration: `pservo calibrate`, docs/can.md)
+SECTIONS = ("device", "valve", "limits", "sim", "model", "can", "cylinder", "sensor", "calibration")
 
 
 def load_rig(path: Path) -> Rig:

@@ -65,6 +65,8 @@ class SimParams:
     # sensor
     sensor_quantum_m: float = 10e-6  #: q, position resolution (m)
     sensor_noise_m: float = 3e-6  #: standard deviation of the position noise (m)
+    sensor_offset_m: float = 0.0  #: the sensor reads offset + gain * x (m): hidden, found by ``pservo calibrate``
+    sensor_gain: float = 1.0  #: (-)
     # numerics
     substep_s: float = 1e-4  #: longest explicit sub-step (s); 0.1 ms is the reference accuracy
 
@@ -139,6 +141,8 @@ RANGES: dict[str, Num] = {
     "stop_stick_velocity_m_s": Num("m/s", 0.0, 10.0, low_open=True),
     "sensor_quantum_m": Num("m", 0.0, 1e-2),
     "sensor_noise_m": Num("m", 0.0, 1e-2),
+    "sensor_offset_m": Num("m", -10.0, 10.0),
+    "sensor_gain": Num("", 0.0, 100.0, low_open=True),
     # above 1 ms the explicit integration is unstable; at 0.1 us a simulated sample already
     # costs about its own length in wall time (measured 0.97 ms per 1 ms sample, 97 ns a
     # sub-step, load average 6.2); 1e-12 s took 30 s a sample
