@@ -109,8 +109,8 @@ def test_no_room_means_no_trim():
         ({"loop_plant": "1/(s^2*(s+1))"}, "unstable"),  # C H / (1 + C H) has poles in Re s > 0
         ({"loop_plant": "1/s^50"}, "unstable"),
         ({"loop_plant": "0/s"}, "is zero"),
-        ({"loop_plant": "1e300/(s*(1e-300*s+1))"}, "cannot be simulated"),
-        ({"loop_plant": "1/(s^1.999*(s^0.001+1e-9))"}, "cannot be simulated"),
+        ({"loop_plant": "1e300/(s*(1e-300*s+1))"}, "beyond the floating-point range"),
+        ({"loop_plant": "1/(s^1.999*(s^0.001+1e-9))"}, "beyond the floating-point range"),
     ],
 )
 def test_bad_loop_settings_are_one_line_errors(tmp_path, extra, message):

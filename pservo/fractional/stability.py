@@ -87,11 +87,12 @@ def zero_bounds(terms: Terms) -> tuple[float, float]:
     def boundary(pred, direction: float) -> float:
         """log r where the monotone ``pred`` flips: true on the ``direction`` side."""
         x_false = x_true = 0.0
+        # bounded: past |log r| = 750 (|s| beyond 1e325) the poles are out of the float range anyway
         if pred(0.0):
-            while pred(x_false):
+            while pred(x_false) and abs(x_false) <= 750.0:
                 x_false -= direction
         else:
-            while not pred(x_true):
+            while not pred(x_true) and abs(x_true) <= 750.0:
                 x_true += direction
         for _ in range(200):
             mid = 0.5 * (x_true + x_false)
