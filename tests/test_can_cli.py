@@ -153,6 +153,9 @@ def test_track_over_can_to_a_separate_emulator_process(tmp_path):
     assert n == 1
     text, n = re.subn(r"^max_delay_s = .*$", "max_delay_s = 0.5", text, count=1, flags=re.M)  # likewise the delay
     assert n == 1
+    # ... and the heartbeat (its timeout is 3 periods + 50 ms: 1.55 s here)
+    text, n = re.subn(r"^heartbeat_period_s = [0-9.]+", "heartbeat_period_s = 0.5", text, count=1, flags=re.M)
+    assert n == 1
     rig.write_text(text)
     with EmulatorProcess(str(rig), seed=4) as emulator:
         result = run_track("step", device="can", rig_path=emulator.rig_path, runs_dir=tmp_path / "runs", seed=4, protocol=protocol)
