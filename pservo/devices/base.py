@@ -15,6 +15,8 @@ import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
+from pservo.store.rigfile import ValveRange  # the rig file's [valve]: a value of the store layer, used here
+
 
 @dataclass(frozen=True)
 class Sample:
@@ -25,20 +27,6 @@ class Sample:
     p1: float = math.nan  #: chamber 1 pressure (Pa), NaN if not measured
     p2: float = math.nan  #: chamber 2 pressure (Pa), NaN if not measured
     age: float = 0.0  #: time since the sensor last sent a new value (s); the watchdog reads it
-
-
-@dataclass(frozen=True)
-class ValveRange:
-    """Absolute valve command range and centre (V)."""
-
-    centre_v: float = 5.0
-    min_v: float = 0.0
-    max_v: float = 10.0
-
-    def clamp(self, volts: float) -> float:
-        if not math.isfinite(volts):
-            return self.centre_v
-        return min(self.max_v, max(self.min_v, volts))
 
 
 class Device(ABC):

@@ -17,14 +17,29 @@ read by their back ends.
 
 from __future__ import annotations
 
+import math
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from pservo.devices.base import ValveRange
 from pservo.errors import BadInput
 from pservo.paths import calibrations_dir
 from pservo.store.schema import InputWarning, Num, Text, check_keys, check_table, read_toml, shown, table
+
+@dataclass(frozen=True)
+class ValveRange:
+    """Absolute valve command range and centre (V)."""
+
+    centre_v: float = 5.0
+    min_v: float = 0.0
+    max_v: float = 10.0
+
+    def clamp(self, volts: float) -> float:
+        if not math.isfinite(volts):
+            return self.centre_v
+        return min(self.max_v, max(self.min_v, volts))
+
+
 
 #: The shipped rig description used when --rig is not given, per device kind.
 DEFAULT_RIGS = {"sim": "laski/rig-sim.toml", "model": "laski/rig-sim.toml", "can": "laski/rig-can-dbc.toml"}
