@@ -175,3 +175,13 @@ def test_overrides_are_recorded(tmp_path):
 def test_bad_seeds_are_bad_input(spec, seed):
     with pytest.raises(BadInput, match="seed"):
         open_device(spec, seed=seed)
+
+
+def test_soft_limits_the_sensor_can_never_read_are_refused(tmp_path):
+    # -1 m on a 0..0.6 m stroke: that limit could never stop a run (issue 10)
+    text = (calibration("laski/rig-sim.toml").read_text()
+            .replace("position_min_m = 0.05", "position_min_m = -1.0"))
+    rig = tmp_path / "rig.toml"
+    rig.write_text(text)
+    with pytest.raises(BadInput, match=r"position_min_m = -1 m lies outside the readings of the stroke \(0\.\.0\.6 m\)"):
+        open_device("sim", rig)

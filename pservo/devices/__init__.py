@@ -60,6 +60,7 @@ def open_device(spec: str, rig_path: Path | None = None, seed: int | None = None
         if rig.kind != "sim":
             raise BadInput(f"rig file {rig.path} describes a {rig.kind!r} rig, not a simulated one")
         params, options = params_from_section(rig.section("sim"), f"rig file {rig.path} [sim]")
+        _check_limits_within_stroke(rig, params)
         return SimDevice(params, seed, rig=rig, realtime=realtime, **options)
     if name.startswith("model:"):
         from pservo.devices.model import ModelDevice, model_options
@@ -84,3 +85,16 @@ def open_device(spec: str, rig_path: Path | None = None, seed: int | None = None
 
         return open_can_device(resolve_rig(rig_path, "can"), seed)
     raise BadInput(f"unknown device {spec!r} (valid: {', '.join(DEVICE_NAMES)})")
+
+
+def _check_limits_within_stroke(rig, params) -> None:
+    """Soft limits the sensor can never read (outside the stroke's readings) would
+    never trip: a check disabled by its own setting is bad input (issue 10)."""
+    ends = sorted((params.sensor_offset_m, params.sensor_offset_m + params.sensor_gain * params.stroke_m))
+    lim = rig.limits
+    for key, value in (("position_min_m", lim.position_min_m), ("position_max_m", lim.position_max_m)):
+        if not ends[0] <= value <= ends[1]:
+            raise BadInput(
+                f"rig file {rig.path} [limits] {key} = {value:g} m lies outside the readings of the stroke "
+                f"({ends[0]:g}..{ends[1]:g} m): that soft limit could never stop a run"
+            )
