@@ -462,12 +462,17 @@ class RunFile:
         header = [to_json(v) for v in (device, rig, protocol, controller, attrs or {})] + [command_line]
         header_bytes = sum(len(text.encode("utf-8", "replace")) for text in header)
         if expected_samples is not None:
-            need = estimate_bytes(expected_samples, expected_events, header_bytes, chunk) + reserve_bytes(chunk, batch_bytes)
+            # one write never carries more than the whole run's samples
+            batch_bytes = min(int(batch_bytes), int(expected_samples) * len(SIGNALS) * 8)
+            data_bytes = estimate_bytes(expected_samples, expected_events, header_bytes, chunk)
+            spare = reserve_bytes(chunk, batch_bytes)
+            need = data_bytes + spare
             free = free_bytes(runs_dir)
             if need > free:
                 raise BadInput(
-                    f"the run file needs up to {_size_text(need)} ({expected_samples} samples of {len(SIGNALS)} "
-                    f"signals, uncompressed) but {runs_dir} has {_size_text(free)} free: refused before moving; "
+                    f"the run file needs up to {_size_text(need)} ({_size_text(data_bytes)} for {expected_samples} "
+                    f"samples of {len(SIGNALS)} signals, uncompressed, and {_size_text(spare)} kept in reserve for "
+                    f"its last writes) but {runs_dir} has {_size_text(free)} free: refused before moving; "
                     "free some space, use --runs on another disk, or shorten the run")
         started = utc_now()
         path, fd = _create_unique(runs_dir, kind, started)
