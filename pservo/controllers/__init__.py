@@ -152,17 +152,10 @@ def save_controller_file(path, controller_or_params, realisation: bool = True) -
 
 
 def _write_text(out: Path, content: str) -> None:
-    """Write atomically: a partial file never replaces a good one."""
-    tmp = out.with_name(out.name + ".tmp")
-    try:
-        tmp.write_text(content, encoding="utf-8")
-        tmp.replace(out)
-    except OSError as exc:
-        try:
-            tmp.unlink(missing_ok=True)
-        except OSError:
-            pass
-        raise BadInput(f"cannot write controller file {out}: {exc.strerror or exc}") from None
+    """Write atomically (pservo.store.atomic): a partial file never replaces a good one."""
+    from pservo.store.atomic import write_atomic
+
+    write_atomic(out, lambda tmp: tmp.write_text(content, encoding="utf-8"), "controller file")
 
 
 def load_controller_file(path) -> SumOfPowersController:

@@ -50,21 +50,16 @@ class Model:
 
 
 def write_toml(path: Path, data: dict, what: str = "") -> None:
-    """Write atomically: a partial file never replaces a good one. Every TOML file
-    pservo writes (models, controllers) goes through here: a folder that does not
-    exist or cannot be written is BadInput, ``cannot write ...``."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    try:
+    """Write atomically (pservo.store.atomic): a partial file never replaces a good one.
+    Every TOML file pservo writes (models, controllers) goes through here: a folder
+    that does not exist or cannot be written is BadInput, ``cannot write ...``."""
+    from pservo.store.atomic import write_atomic
+
+    def dump(tmp: Path) -> None:
         with open(tmp, "wb") as fh:
             tomli_w.dump(data, fh)
-        tmp.replace(path)
-    except OSError as exc:
-        try:
-            tmp.unlink(missing_ok=True)
-        except OSError:
-            pass
-        raise BadInput(f"cannot write {what + ' file ' if what else ''}{path}: {exc.strerror or exc}") from None
+
+    write_atomic(Path(path), dump, f"{what} file" if what else "")
 
 
 #: the keys of a model file
