@@ -201,7 +201,7 @@ def test_runs_table_figure_report_and_downloads(server):
     done = run_track("step", "pid", duration=0.5, device="sim", runs_dir=server.runs, seed=2)
     # a run whose writer died: its file still says running
     dead = RunFile.create(server.runs, "warmup", device={"kind": "sim"}, rig={}, protocol={}, controller={}, seed=1)
-    dead._h5.close()
+    dead.abandon()  # the writer dies: the file keeps its data and says running
     rows = {r["name"]: r for r in server.json("/api/runs")}
     rec = open_run(done.path)
     row = rows[done.path.name]

@@ -357,7 +357,10 @@ def run_loop(
     except KeyboardInterrupt:  # no handler installed (stop_on_signals not used): still an orderly stop
         status, reason = "aborted", "interrupted (KeyboardInterrupt)"
     except Exception as exc:  # device errors and anything else: the run failed, the valve still centres
-        status, reason = "failed", f"{type(exc).__name__}: {exc}"
+        if _from_interrupt(exc):  # a second Ctrl-C inside HDF5's call of the file writer (a SystemError)
+            status, reason, hurry = "aborted", f"{stop.reason or 'interrupted'}; second interrupt: orderly stop skipped", True
+        else:
+            status, reason = "failed", f"{type(exc).__name__}: {exc}"
     finally:
         if gc_was_enabled:
             gc.enable()
@@ -472,24 +475,45 @@ def _stop(plan, device, runfile, state: _State, status, reason, hurry, saturated
                 runfile.set_attrs(**outcome.extra)
         runfile.close(status, reason)
     except HurryStop:
-        _centre(device)
-        if not hurry:
-            reason = f"{reason}; second interrupt: orderly stop skipped" if reason else "second interrupt: orderly stop skipped"
-        outcome.reason = reason
-        _close_quietly(runfile, status, reason)
+        _hurried(device, runfile, outcome, status, reason, hurry)
     except Exception as exc:  # the file could not be finished: say so in it if possible
-        _centre(device)
-        status = "failed"
-        reason = f"{reason}; finishing the run file failed: {type(exc).__name__}: {exc}" if reason else (
-            f"finishing the run file failed: {type(exc).__name__}: {exc}")
-        outcome.status, outcome.reason = status, reason
-        _close_quietly(runfile, status, reason)
+        if _from_interrupt(exc):
+            # a second Ctrl-C inside HDF5's call of the file writer surfaces as a SystemError
+            # caused by the HurryStop: it is the interrupt, not a failure of the file
+            _hurried(device, runfile, outcome, status, reason, hurry)
+        else:
+            _centre(device)
+            status = "failed"
+            reason = f"{reason}; finishing the run file failed: {type(exc).__name__}: {exc}" if reason else (
+                f"finishing the run file failed: {type(exc).__name__}: {exc}")
+            outcome.status, outcome.reason = status, reason
+            _close_quietly(runfile, status, reason)
     if runfile.fault:
         outcome.storage_fault = runfile.fault
         if runfile.fault not in outcome.reason:
             outcome.status = "failed"
             outcome.reason = f"{outcome.reason}; {runfile.fault}" if outcome.reason else runfile.fault
     return outcome
+
+
+def _hurried(device, runfile: RunFile, outcome: LoopOutcome, status: str, reason: str, hurry: bool) -> None:
+    """A second interrupt during the orderly stop: centre, mark the file, skip the rest."""
+    _centre(device)
+    if not hurry:
+        reason = f"{reason}; second interrupt: orderly stop skipped" if reason else "second interrupt: orderly stop skipped"
+    outcome.reason = reason
+    _close_quietly(runfile, status, reason)
+
+
+def _from_interrupt(exc: BaseException) -> bool:
+    """Whether ``exc`` was caused by a KeyboardInterrupt (HurryStop) somewhere down its chain."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        exc = exc.__cause__ or exc.__context__
+    return False
 
 
 def _close_quietly(runfile: RunFile, status: str, reason: str) -> None:
