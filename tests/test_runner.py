@@ -293,7 +293,7 @@ def test_a_run_whose_file_would_not_fit_is_refused_before_moving(tmp_path, monke
     # 60 s at 1 ms: 61 002 samples of 7 float64 signals, 3.42 MB uncompressed, and the reserve kept ahead
     monkeypatch.setattr(runfile, "free_bytes", lambda folder: 3_000_000)
     dev = Integrator()
-    with pytest.raises(BadInput, match=r"needs up to \d+\.\d\d MB \(6\d{4} samples.* has 3\.00 MB free: refused before moving"):
+    with pytest.raises(BadInput, match=r"needs up to \d+\.\d\d MB \(\d+\.\d\d MB for 6\d{4} samples.* has 3\.00 MB free: refused before moving"):
         _track(tmp_path, dev, PController(4.0), ref="sine", amplitude=0.05, offset=0.25, duration=60.0)
     assert dev.commands == [] and list(tmp_path.iterdir()) == []
 
