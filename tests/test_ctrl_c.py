@@ -76,3 +76,19 @@ def test_ctrl_c_twice_exits_130(tmp_path, second):
     assert "Traceback" not in err
     rec = open_run(path)
     assert rec.status == "aborted" and "SIGINT" in rec.reason and rec.signals["valve"][-1] == 5.0
+
+
+def test_an_interrupt_in_a_callback_is_no_traceback():
+    # a second Ctrl-C landing in a weakref callback reaches sys.unraisablehook: dropped there
+    from types import SimpleNamespace
+
+    from pservo.cli.main import _quiet_interrupts
+    from pservo.runner.stopping import HurryStop
+
+    seen = []
+    hook = _quiet_interrupts(seen.append)
+    hook(SimpleNamespace(exc_type=HurryStop))
+    hook(SimpleNamespace(exc_type=KeyboardInterrupt))
+    other = SimpleNamespace(exc_type=ValueError)
+    hook(other)
+    assert seen == [other]

@@ -78,7 +78,22 @@ def print_input_warnings() -> None:
     warnings.showwarning = show
 
 
+def _quiet_interrupts(previous):
+    """An ``sys.unraisablehook`` that drops interrupts: a Ctrl-C that lands in a weakref
+    callback or a destructor cannot propagate (Python prints "Exception ignored in ...
+    Traceback"); it is still an interrupt the run already handles, never a traceback
+    for the user. Everything else goes to ``previous``."""
+
+    def hook(unraisable) -> None:
+        if isinstance(unraisable.exc_type, type) and issubclass(unraisable.exc_type, KeyboardInterrupt):
+            return
+        previous(unraisable)
+
+    return hook
+
+
 def main() -> None:
+    sys.unraisablehook = _quiet_interrupts(sys.unraisablehook)
     try:
         # A run routes SIGINT and SIGTERM to its own orderly stop (pservo.runner.stopping)
         # and puts this handler back when it ends.
