@@ -1,11 +1,11 @@
-"""Errors that reach the user as one line and an exit status (design.md).
+"""Errors that reach the user as one line and an exit status (docs/CONTRACTS.md).
 
 The library raises these; only the CLI turns them into messages and exit codes.
 """
 
 
 class PservoError(Exception):
-    """Base class: a problem to show as one line. ``exit_code`` per design.md."""
+    """Base class: a problem to show as one line. ``exit_code`` per docs/CONTRACTS.md."""
 
     exit_code = 1
 

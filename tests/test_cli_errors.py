@@ -1,4 +1,4 @@
-"""QA's defects of the command line's error contract (design.md): bad usage or
+"""QA's defects of the command line's error contract (docs/CONTRACTS.md): bad usage or
 bad input is ONE line ``pservo: error: ...`` on stderr and exit 2, never a
 traceback; an interrupted command exits 130 with one line; results print as
 they are (rich markup never eats them)."""

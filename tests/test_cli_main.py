@@ -1,4 +1,4 @@
-"""The command line's contract (design.md): bad usage is one line on stderr and
+"""The command line's contract (docs/CONTRACTS.md): bad usage is one line on stderr and
 exit 2, never a traceback; --help on every command."""
 
 import subprocess

@@ -38,7 +38,7 @@ def test_fits_match_the_simulated_rig(demo):
     _, result, _ = demo
     assert result.fits["tf3"].fit_percent > 90
     assert result.fits["fo"].fit_percent > 90
-    # The rig's loop gain: H(s) ~ K/s with K near the paper's 2.3 m/s/V (pneumatic-model.md)
+    # The rig's loop gain: H(s) ~ K/s with K near the paper's 2.3 m/s/V (docs/physics.md)
     assert 1.5 < result.fits["int"].parameters["K"] < 3.0
 
 

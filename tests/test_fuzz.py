@@ -1,7 +1,7 @@
 """Hostile input, generated (hypothesis): expressions, rig, protocol and controller
 files and the acquisition commands' options.
 
-The contract (design.md, issue 10): every input either works or is refused with
+The contract (docs/CONTRACTS.md, issue 10): every input either works or is refused with
 exit 2 and ONE line ``pservo: error: ...`` on stderr; never a traceback, an
 "internal error" or a Python warning (RuntimeWarning from a NaN); nothing left
 behind when refused; a run that starts leaves a readable run file with its status.

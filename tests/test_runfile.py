@@ -1,4 +1,4 @@
-"""Run files: the design.md layout read back with plain h5py, unique names,
+"""Run files: the docs/CONTRACTS.md layout read back with plain h5py, unique names,
 interrupted files (writer killed) read as interrupted, bad files are BadInput."""
 
 import json

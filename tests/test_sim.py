@@ -1,4 +1,4 @@
-"""The sim device against the calibration targets of shared/pneumatic-model.md
+"""The sim device against the calibration targets of docs/physics.md
 and the paper's identified models, and against independent solutions.
 
 References: G(s) and H(s) of the paper (python-control step responses), the
@@ -137,7 +137,7 @@ def test_end_stops_hold_the_piston_inside_the_stroke():
     assert dev.state.x == 0.0
 
 
-# --- calibration targets (pneumatic-model.md) -------------------------------------
+# --- calibration targets (docs/physics.md) -------------------------------------
 
 
 def test_open_loop_velocity_gain_at_a_0_3_v_step_is_near_h():

@@ -1,4 +1,4 @@
-"""``pservo``: the command line (design.md). Commands parse, call one library
+"""``pservo``: the command line (docs/CONTRACTS.md). Commands parse, call one library
 function and print; they live one module per group and are registered here.
 The console entry point is :func:`pservo.cli.main.main`, which imports this
 module inside its handler for interrupts."""
@@ -24,7 +24,7 @@ MAX_SEED = 2**63 - 1
 
 class _Group(click.Group):
     """Turns every error, the library's and click's usage errors alike, into one
-    line on stderr and its exit status (design.md: 2 for bad usage or input)."""
+    line on stderr and its exit status (docs/CONTRACTS.md: 2 for bad usage or input)."""
 
     def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
         print_input_warnings()

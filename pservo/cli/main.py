@@ -14,7 +14,7 @@ import sys
 import threading
 
 #: exit status of an interrupted command (128 + SIGINT, the shell's convention for Ctrl-C);
-#: SIGTERM is one Ctrl-C (design.md "Stopping") and exits the same way
+#: SIGTERM is one Ctrl-C (docs/CONTRACTS.md "Stopping") and exits the same way
 EXIT_INTERRUPTED = 130
 
 

@@ -1,4 +1,4 @@
-"""Model tools (no device): ``pservo response`` and ``pservo bode`` (design.md).
+"""Model tools (no device): ``pservo response`` and ``pservo bode`` (docs/CONTRACTS.md).
 
 ``response PLANT [--controller C]``: the step, ramp or impulse response of a
 model, or of the unity-feedback loop P C / (1 + P C) with the ideal continuous

@@ -1,4 +1,4 @@
-"""Controller parameters and controller files (TOML, design.md).
+"""Controller parameters and controller files (TOML, docs/CONTRACTS.md).
 
 A controller is a sum of terms k s^a applied to the control error:
 ``pid`` (Kp + Ki/s + Kd s), ``fopid`` (Kp + Ki s^-lam + Kd s^mu, Podlubny's

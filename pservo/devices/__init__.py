@@ -1,7 +1,7 @@
 """Devices: one small interface (:class:`Device`), back ends picked by name.
 
 ``open_device("sim" | "model:SPEC" | "can", rig_path, seed, realtime)`` is the
-factory the runner and the CLI use (design.md, ``--device``). Back ends are
+factory the runner and the CLI use (docs/CONTRACTS.md, ``--device``). Back ends are
 imported only when asked for, so that ``--device model:...`` never loads numba
 and ``--device sim`` never loads python-can.
 """

@@ -1,4 +1,4 @@
-"""Parser for transfer-function expressions in s (design.md), never ``eval``.
+"""Parser for transfer-function expressions in s (docs/CONTRACTS.md), never ``eval``.
 
 Grammar (recursive descent; ``^`` binds tighter than unary minus, as in MATLAB)::
 

@@ -3,7 +3,7 @@
 A :class:`Plan` is pure data: the set point of each sample k (t_k = k ts),
 named phases (sample ranges), the test window the metrics are taken over,
 events to record at given samples, and the JSON description and extra
-attributes for the run file. Nothing here touches a device (design.md: a
+attributes for the run file. Nothing here touches a device (docs/CONTRACTS.md: a
 protocol can be tested without one).
 
 A builder returns the plan of the test itself, starting at sample 0 from

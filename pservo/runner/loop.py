@@ -52,7 +52,7 @@ from pservo.runner.safety import SafetyMonitor, SafetyStop
 from pservo.runner.stopping import HurryStop, StopRequest
 from pservo.store.runfile import SIGNALS, RunFile, StorageFault, iso_utc
 
-#: longest stretch of run time between two writes to the file (s), design.md
+#: longest stretch of run time between two writes to the file (s), docs/CONTRACTS.md
 FLUSH_EVERY_S = 0.2
 #: the paced schedule starts this long after tick 0 (s), time to record where it starts
 SCHEDULE_DELAY_S = 5e-3

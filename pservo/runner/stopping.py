@@ -1,4 +1,4 @@
-"""Stopping rules of a run (design.md "Stopping").
+"""Stopping rules of a run (docs/CONTRACTS.md "Stopping").
 
 - Ctrl-C (SIGINT) once, or SIGTERM once: :attr:`StopRequest.requested`
   becomes true; the loop notices it at the end of the current sample and

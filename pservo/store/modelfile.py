@@ -1,4 +1,4 @@
-"""Model files (TOML, design.md): a transfer function and where it came from.
+"""Model files (TOML, docs/CONTRACTS.md): a transfer function and where it came from.
 
 Keys: ``expression`` (text in s, parsed by :mod:`pservo.fractional.expr`),
 ``description``, ``[input]``/``[output]`` (``name``, ``unit``), optional

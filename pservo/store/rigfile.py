@@ -1,4 +1,4 @@
-"""Rig files (TOML, design.md): device kind and connection, signal scaling,
+"""Rig files (TOML, docs/CONTRACTS.md): device kind and connection, signal scaling,
 valve centre, soft limits, watchdog.
 
 Common sections, read here::

@@ -1,4 +1,4 @@
-"""HDF5 run files (design.md "Files"): one file per run, written while it goes.
+"""HDF5 run files (docs/CONTRACTS.md "Files"): one file per run, written while it goes.
 
 Layout (schema ``pservo-run/1``)::
 
@@ -26,7 +26,7 @@ Every dataset has a ``units`` attribute.
 Crash safety: the file uses HDF5's default (earliest) format and is flushed
 after every block of samples and every event (the runner completes a block at
 least every 0.2 s of run time; a paced loop writes it in steps,
-:meth:`RunFile.stage` and :meth:`RunFile.write_step`). design.md reports that such a file survived
+:meth:`RunFile.stage` and :meth:`RunFile.write_step`). docs/CONTRACTS.md reports that such a file survived
 61 of 61 ``kill -9`` and reopens with plain h5py, whereas ``libver="latest"``
 without SWMR does not; so no ``libver`` is set here. ``status`` stays
 ``running`` until :meth:`RunFile.close`: a reader seeing ``running`` knows the

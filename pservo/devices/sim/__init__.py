@@ -1,4 +1,4 @@
-"""``sim``: the physics simulator of the paper's rig (shared/pneumatic-model.md).
+"""``sim``: the physics simulator of the paper's rig (docs/physics.md).
 
 - :mod:`.params`: the parameters with units, sets ``laski`` and ``datasheet``;
 - :mod:`.reference`: the readable pure-Python integrator (the reference);

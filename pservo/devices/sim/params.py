@@ -1,4 +1,4 @@
-"""Parameters of the simulated rig (shared/pneumatic-model.md), with units.
+"""Parameters of the simulated rig (docs/physics.md), with units.
 
 Two shipped sets: ``laski`` (default; calibrated to the paper's identified
 models H(s) and G(s)) and ``datasheet`` (the paper's nominal 0.8 kg moving mass

@@ -1,6 +1,6 @@
 """The readable reference integrator of the simulated rig, in plain Python.
 
-Model: shared/pneumatic-model.md (valve spool and ISO 6358 edges, chamber
+Model: docs/physics.md (valve spool and ISO 6358 edges, chamber
 pressures after Richer and Hurmuzlu, piston with Karnopp stick-slip, Stribeck,
 viscous friction, cold state, dwell, end stops).
 
